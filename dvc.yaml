@@ -1,0 +1,175 @@
+# raw -> ingest -> normalize -> resample -> embed -> splits -> evaluate@(setting, model) -> report
+#                                                    \-> train@model -> models/ -> translate / describe
+# Each stage lists exactly the code, data and params it reads, so DVC reruns only what a change touches.
+stages:
+  ingest:
+    cmd: python -m stages.ingest
+    deps:
+      - ${data.raw_dir}
+      - stages/ingest.py
+      - forcelang/rawdata.py
+      - forcelang/schemas.py
+    params:
+      - data.raw_dir
+      - data.on_invalid
+    outs:
+      - data/interim/trials.parquet
+      - reports/ingest_issues.csv:
+          cache: false
+
+  normalize:
+    cmd: python -m stages.normalize
+    deps:
+      - data/interim/trials.parquet
+      - stages/normalize.py
+      - forcelang/preprocess.py
+    params:
+      - data.procedures
+      - preprocess.normalize
+    outs:
+      - data/interim/normalized.parquet
+      - data/interim/norm_stats.csv:
+          cache: false
+
+  resample:
+    cmd: python -m stages.resample
+    deps:
+      - data/interim/normalized.parquet
+      - stages/resample.py
+      - forcelang/preprocess.py
+    params:
+      - preprocess.duration
+      - preprocess.steps
+    outs:
+      - data/processed/profiles.npz
+      - data/processed/index.parquet
+
+  embed:
+    cmd: python -m stages.embed
+    deps:
+      - data/processed/index.parquet
+      - stages/embed.py
+      - forcelang/phrases.py
+      - forcelang/sbert.py
+    params:
+      - embed.sbert_model
+    outs:
+      - data/processed/phrase_embeddings.npz
+
+  embed_words:
+    cmd: python -m stages.embed_words
+    deps:
+      - stages/embed_words.py
+      - forcelang/sbert.py
+      - forcelang/metrics.py
+    params:
+      - metrics.sbert_model
+    outs:
+      - data/processed/word_embeddings.npz
+
+  splits:
+    cmd: python -m stages.splits
+    deps:
+      - data/processed/index.parquet
+      - stages/splits.py
+      - forcelang/splits.py
+    params:
+      - eval.seed
+      - eval.settings
+      - eval.in_distribution
+      - eval.ood_modifier
+      - eval.ood_direction
+      - eval.loso
+    outs:
+      - data/processed/splits.json
+
+  # Binary-phrase models: do not read the SBERT phrase embeddings, so changing embed.sbert_model leaves them be.
+  evaluate_b:
+    matrix:
+      setting: ${eval.settings}
+      model: [SVM_KNN, DMLP_B, DAE_B]
+    cmd: python -m stages.evaluate ${item.setting} ${item.model}
+    deps:
+      - data/processed/profiles.npz
+      - data/processed/index.parquet
+      - data/processed/splits.json
+      - data/processed/word_embeddings.npz
+      - stages/evaluate.py
+      - forcelang/evaluate.py
+      - forcelang/metrics.py
+      - forcelang/models
+      - forcelang/phrases.py
+    params:
+      - ${item.model}
+      - train.threads
+    outs:
+      - reports/eval/${item.setting}/${item.model}:
+          persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
+
+  evaluate_s:
+    matrix:
+      setting: ${eval.settings}
+      model: [DMLP_S, DAE_S]
+    cmd: python -m stages.evaluate ${item.setting} ${item.model}
+    deps:
+      - data/processed/profiles.npz
+      - data/processed/index.parquet
+      - data/processed/splits.json
+      - data/processed/word_embeddings.npz
+      - data/processed/phrase_embeddings.npz
+      - stages/evaluate.py
+      - forcelang/evaluate.py
+      - forcelang/metrics.py
+      - forcelang/models
+      - forcelang/phrases.py
+    params:
+      - ${item.model}
+      - train.threads
+    outs:
+      - reports/eval/${item.setting}/${item.model}:
+          persist: true
+
+  report:
+    cmd: python -m stages.report
+    deps:
+      - reports/eval
+      - data/processed/index.parquet
+      - data/processed/profiles.npz
+      - data/interim/norm_stats.csv
+      - stages/report.py
+      - forcelang/report.py
+    params:
+      - eval.settings
+      - eval.models
+    outs:
+      - reports/results.parquet:
+          cache: false
+      - reports/figures:
+          cache: false
+      - reports/README.md:
+          cache: false
+    metrics:
+      - reports/metrics.json:
+          cache: false
+
+  train:
+    matrix:
+      model: [SVM_KNN, DMLP_B, DMLP_S, DAE_B, DAE_S]
+    cmd: python -m stages.train ${item.model}
+    deps:
+      - data/processed/profiles.npz
+      - data/processed/index.parquet
+      - data/processed/phrase_embeddings.npz
+      - stages/train.py
+      - forcelang/models
+      - forcelang/phrases.py
+    params:
+      - ${item.model}
+      - train.threads
+    outs:
+      - models/${item.model}
+
+plots:
+  - reports/figures/in_distribution.png
+  - reports/figures/ood_modifier.png
+  - reports/figures/ood_direction.png

@@ -1,0 +1,94 @@
+"""The Minimal Viable Vocabulary (SPEC §1): modifier and direction words, axes, and phrase text rendering.
+
+Everything downstream names words exactly as here. A phrase is a pair ``(modifier, direction)`` where either
+word may be ``""``. ``MVV_PHRASES`` enumerates the 13 x 18 + 1 = 235 phrases the decoders choose from.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MODIFIERS: tuple[str, ...] = (
+    "slightly", "greatly", "smoothly", "sharply", "slowly", "quickly",
+    "lightly", "significantly", "softly", "harshly", "gradually", "immediately",
+)
+DIRECTIONS: tuple[str, ...] = (
+    "backward", "backward-down", "backward-left", "backward-right", "backward-up", "down",
+    "down-forward", "down-left", "down-right", "forward", "forward-left", "forward-right",
+    "forward-up", "left", "left-up", "right", "right-up", "up",
+)
+PROCEDURES: tuple[str, ...] = ("phrase_to_force", "force_to_phrase")
+
+#: Unit vectors of the simple direction words: +x = right, +y = forward, +z = up.
+AXES: dict[str, np.ndarray] = {
+    "right": np.array([1.0, 0.0, 0.0]),
+    "left": np.array([-1.0, 0.0, 0.0]),
+    "forward": np.array([0.0, 1.0, 0.0]),
+    "backward": np.array([0.0, -1.0, 0.0]),
+    "up": np.array([0.0, 0.0, 1.0]),
+    "down": np.array([0.0, 0.0, -1.0]),
+}
+
+Phrase = tuple[str, str]  # (modifier, direction), "" = empty word
+
+
+def direction_words(direction: str) -> list[str]:
+    """``"left-up"`` -> ``["left", "up"]``; ``""`` -> ``[]``."""
+    return [w for w in direction.split("-") if w]
+
+
+def direction_text(direction: str) -> str:
+    """Direction as text: ``"down-forward"`` -> ``"down and forward"`` (SPEC §1)."""
+    return " and ".join(direction_words(direction))
+
+
+def direction_vector(direction: str) -> np.ndarray:
+    """Unit vector of a direction (zero vector for the empty direction)."""
+    words = direction_words(direction)
+    if not words:
+        return np.zeros(3)
+    v = sum(AXES[w] for w in words)
+    return v / np.linalg.norm(v)
+
+
+def compound_direction(first: str, second: str = "") -> str:
+    """Join two simple direction words into the MVV compound, in the MVV's spelling order.
+
+    ``("forward", "right")`` -> ``"forward-right"``, ``("up", "left")`` -> ``"left-up"``. Raises ``ValueError``
+    when the pair has no MVV compound (e.g. ``left`` + ``right``).
+    """
+    words = [w.strip().lower() for w in (first, second) if w and w.strip()]
+    if not words:
+        return ""
+    if len(words) == 1 or words[0] == words[1]:
+        candidate = words[0]
+    else:
+        candidate = "-".join(sorted(words))
+    if candidate not in DIRECTIONS:
+        raise ValueError(f"no MVV direction for {first!r} + {second!r} (expected one of {', '.join(DIRECTIONS)})")
+    return candidate
+
+
+def phrase_text(modifier: str, direction: str) -> str:
+    """SBERT rendering of a phrase (SPEC §4): ``"Move {modifier} {direction words joined by ' and '}."``.
+
+    No double spaces when a word is empty; the empty phrase is ``""``.
+    """
+    parts = [p for p in (modifier, direction_text(direction)) if p]
+    if not parts:
+        return ""
+    return "Move " + " ".join(parts) + "."
+
+
+def _all_phrases() -> tuple[Phrase, ...]:
+    phrases = [(m, d) for m in ("",) + MODIFIERS for d in DIRECTIONS]
+    return tuple(phrases) + (("", ""),)
+
+
+#: The 13 x 18 + 1 = 235 phrases of the MVV: every (modifier or none, direction) plus the empty phrase.
+MVV_PHRASES: tuple[Phrase, ...] = _all_phrases()
+
+#: Slot vocabularies of the 62-d binary phrase vector: index 0 is the null word.
+MODIFIER_SLOT: tuple[str, ...] = ("",) + MODIFIERS + DIRECTIONS  # 31 entries; only "" + modifiers are valid
+DIRECTION_SLOT: tuple[str, ...] = ("",) + MODIFIERS + DIRECTIONS
+SLOT_SIZE = len(MODIFIER_SLOT)  # 31
