@@ -49,6 +49,75 @@ def import_pickles(
     typer.echo(f"wrote {len(folders)} participant folder(s) to {dest}")
 
 
+@app.command("add-participant")
+def add_participant(
+    src: Path = typer.Argument(..., help="A participant folder (trials.csv + forces.csv) or one user's pickle files."),
+    participant_id: Optional[str] = typer.Option(None, "--id", help="Folder name in the raw folder (default: next free pNN)."),
+    raw_dir: Optional[Path] = typer.Option(None, "--raw-dir", help="Raw folder (default: data.raw_dir in params.yaml)."),
+) -> None:
+    """Validate one participant's data and copy it into the raw folder; nothing is copied if anything is wrong."""
+    from forcelang import io
+    from forcelang.participants import add_participant as _add, describe_status, dvc_status, find_repo
+    from forcelang.rawdata import RawDataError
+
+    if raw_dir is None:
+        if not Path("params.yaml").is_file():
+            typer.echo("no params.yaml here: run from the project root or pass --raw-dir", err=True)
+            raise typer.Exit(2)
+        raw_dir = Path(io.load_params()["data"]["raw_dir"])
+    try:
+        added = _add(src, raw_dir, participant_id=participant_id)
+    except RawDataError as err:
+        typer.echo(str(err), err=True)
+        raise typer.Exit(1)
+    typer.echo(f"added participant {added.participant}: {added.trials} trials from {src} -> {added.folder}")
+    for line in describe_status(dvc_status(find_repo())):
+        typer.echo(line)
+
+
+@app.command()
+def translate(
+    texts: List[str] = typer.Argument(..., help="Texts to translate into force profiles."),
+    model: str = typer.Option("DAE_S", "--model", help="Trained model under --models-dir."),
+    out: Path = typer.Option(Path("translations"), "--out", help="Folder for <slug>.csv and <slug>.png per text."),
+    models_dir: Path = typer.Option(Path("models"), "--models-dir", help="Folder of trained models (dvc repro train)."),
+) -> None:
+    """Map each text to its MVV phrase (SBERT, threshold translate.sigma) and to a force profile in newtons."""
+    from forcelang.translate import ForceLanguage, slug, write_profile
+
+    fl = ForceLanguage.load(models_dir, model)
+    taken: set[str] = set()
+    for result in fl.translate_many(texts):
+        csv_path, png_path = write_profile(result, out, slug(result.text, taken=taken))
+        typer.echo(f"{result.text!r} -> {result.phrase_text} {result.phrase!r} (similarity {result.similarity:.3f}): "
+                   f"{csv_path}, {png_path}")
+
+
+@app.command()
+def describe(
+    files: List[Path] = typer.Argument(..., help="CSV recordings: t,fx,fy,fz, or a raw forces.csv (each trial)."),
+    model: str = typer.Option("DAE_B", "--model", help="Trained model under --models-dir."),
+    models_dir: Path = typer.Option(Path("models"), "--models-dir", help="Folder of trained models (dvc repro train)."),
+) -> None:
+    """Print the phrase a trained model gives each force recording; bad files get the validator's messages."""
+    from forcelang.rawdata import RawDataError
+    from forcelang.translate import ForceLanguage
+
+    fl = ForceLanguage.load(models_dir, model)
+    failed = False
+    for file in files:
+        try:
+            descriptions = fl.describe_csv(file)
+        except RawDataError as err:
+            typer.echo(str(err), err=True)
+            failed = True
+            continue
+        for description in descriptions:
+            typer.echo(str(description))
+    if failed:
+        raise typer.Exit(1)
+
+
 def main(argv: Optional[List[str]] = None) -> None:
     app(argv)
 

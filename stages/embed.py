@@ -1,0 +1,42 @@
+"""Stage ``embed``: SBERT vectors of the 235 MVV phrases and of every distinct free-text phrase of the data set.
+
+In: ``data/processed/index.parquet`` and params ``embed.sbert_model``, ``embed.batch_size``. Out:
+``data/processed/phrase_embeddings.npz`` (``text``, ``modifier``, ``direction``, ``is_mvv``, ``vector``, ``model``),
+read by the ``*_S`` models so that nothing later loads SBERT to encode the training phrases again.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pandas as pd
+
+from forcelang import io, sbert
+from forcelang.phrases import PhraseTable, dataset_phrases
+from forcelang.tracking import stage_run
+
+INDEX = "data/processed/index.parquet"
+OUT = "data/processed/phrase_embeddings.npz"
+
+
+def main() -> None:
+    params = io.load_params()
+    with stage_run("embed", params, keys=["embed"]) as run:
+        name = str(params["embed"]["sbert_model"])
+        start = time.perf_counter()
+        encoder = sbert.load_encoder(name)
+        table = PhraseTable.encode(
+            encoder,
+            extra_texts=dataset_phrases(pd.read_parquet(INDEX, columns=["phrase", "modifier", "direction"]), source=INDEX),
+            model=sbert.model_id(name),
+            batch_size=int(params["embed"]["batch_size"]),
+        )
+        table.save_npz(OUT)
+        run.set_tags({"sbert_model": table.model})
+        run.log_metrics(
+            {"phrases": len(table.phrases), "dim": table.dim, "seconds": time.perf_counter() - start}
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,30 @@
+"""Stage ``embed_words``: the metric encoder's vectors of the words ModSim / DirSim compare (SPEC §6).
+
+In: param ``metrics.sbert_model``. Out: ``data/processed/word_embeddings.npz`` with ``word`` ("" + the 12 modifiers +
+the 18 direction texts such as "left and up"), ``vector`` float32 (31, D) and ``model``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from forcelang import io, sbert
+from forcelang.phrases import metric_words
+from forcelang.tracking import stage_run
+
+OUT = "data/processed/word_embeddings.npz"
+
+
+def main() -> None:
+    params = io.load_params()
+    with stage_run("embed_words", params, keys=["metrics"]) as run:
+        name = str(params["metrics"]["sbert_model"])
+        words = metric_words()
+        vectors = sbert.encode(sbert.load_encoder(name), words)
+        io.save_npz(OUT, word=np.array(words, dtype=str), vector=vectors, model=np.array(sbert.model_id(name)))
+        run.set_tags({"metrics_sbert_model": sbert.model_id(name)})
+        run.log_metrics({"words": len(words), "dim": int(vectors.shape[1])})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+"""SVM_KNN (SPEC §5): SVC per slot on J(T), k-NN phrase -> ramp, exact save/load through skops."""
+
+from __future__ import annotations
+
+import collections
+import json
+
+import numpy as np
+import pytest
+import skops.io
+
+from forcelang import vocab
+from forcelang.models import load_model, make_model
+from forcelang.models.svm_knn import SvmKnn, final_impulse
+
+STEPS = 256
+DIRECTIONS = ["left", "right", "up", "down", "forward", "backward"]
+MODIFIERS = {"slightly": 0.5, "greatly": 2.0}
+
+
+def synthetic(n: int, seed: int) -> tuple[np.ndarray, list[tuple[str, str]]]:
+    """Noisy ramps toward 6 directions with two magnitudes: profiles (n, 768) and their phrases."""
+    rng = np.random.default_rng(seed)
+    ramp = np.linspace(0.0, 1.0, STEPS) ** 1.5
+    impulse, phrases = [], []
+    for i in range(n):
+        direction, modifier = DIRECTIONS[i % 6], list(MODIFIERS)[(i // 6) % 2]
+        final = vocab.direction_vector(direction) * MODIFIERS[modifier] * rng.uniform(0.8, 1.2) + rng.normal(0, 0.1, 3)
+        impulse.append((final[:, None] * ramp[None, :] + rng.normal(0, 0.01, (3, STEPS))).reshape(-1))
+        phrases.append((modifier, direction))
+    return np.asarray(impulse, dtype=np.float32), phrases
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+
+
+@pytest.fixture(scope="module")
+def fitted() -> SvmKnn:
+    return SvmKnn().fit(*synthetic(72, seed=0))
+
+
+def test_translates_both_ways_on_held_out_trials(fitted):
+    impulse, phrases = synthetic(60, seed=1)
+    predicted = fitted.force_to_phrase(impulse)
+    direction_acc = np.mean([p[1] == t[1] for p, t in zip(predicted, phrases)])
+    modifier_acc = np.mean([p[0] == t[0] for p, t in zip(predicted, phrases)])
+    assert direction_acc > 0.9 and modifier_acc > 0.8  # chance: 1/6 and 1/2
+    forces = fitted.phrase_to_force(phrases)
+    assert forces.shape == (60, 768) and forces.dtype == np.float32
+    assert cosine(final_impulse(forces, STEPS), final_impulse(impulse, STEPS)).mean() > 0.9
+
+
+def test_profile_is_the_straight_line_ending_at_the_training_mean(fitted):
+    impulse, phrases = synthetic(72, seed=0)
+    profile = fitted.phrase_to_force([("greatly", "up")]).reshape(3, STEPS)
+    mine = np.array([p == ("greatly", "up") for p in phrases])
+    np.testing.assert_allclose(profile[:, -1], final_impulse(impulse[mine], STEPS).mean(0), rtol=1e-6)
+    np.testing.assert_allclose(profile[:, 0], profile[:, -1] / STEPS, rtol=1e-6)
+    np.testing.assert_allclose(np.diff(profile, axis=1), profile[:, -1:] / STEPS * np.ones((1, STEPS - 1)), atol=1e-6)
+
+
+def test_unseen_combination_uses_the_phrases_sharing_a_word(fitted):
+    # ("lightly", "up") is unseen; nearest distinct training phrases are ("slightly"|"greatly", "up").
+    profile = fitted.phrase_to_force([("lightly", "up")]).reshape(3, STEPS)
+    expected = (fitted.predict_final([("slightly", "up")]) + fitted.predict_final([("greatly", "up")])) / 2
+    np.testing.assert_allclose(profile[:, -1], expected[0], rtol=1e-6)
+
+
+def test_single_class_slot_is_a_constant():
+    impulse, phrases = synthetic(12, seed=2)
+    model = SvmKnn().fit(impulse, [("", d) for _, d in phrases])
+    assert model.modifier_ == 0
+    assert {m for m, _ in model.force_to_phrase(impulse)} == {""}
+
+
+def test_save_load_round_trips_predictions_exactly(fitted, tmp_path):
+    fitted.save(tmp_path / "SVM_KNN")
+    config = json.loads((tmp_path / "SVM_KNN" / "config.json").read_text())
+    assert config["name"] == "SVM_KNN" and config["params"]["C"] == 32.0 and "scikit-learn" in config["versions"]
+    back = load_model(tmp_path / "SVM_KNN")
+    assert isinstance(back, SvmKnn)
+    impulse, phrases = synthetic(30, seed=3)
+    assert back.force_to_phrase(impulse) == fitted.force_to_phrase(impulse)
+    np.testing.assert_array_equal(back.phrase_to_force(phrases), fitted.phrase_to_force(phrases))
+
+
+def test_fit_is_deterministic_and_built_from_params():
+    impulse, phrases = synthetic(36, seed=4)
+    a = make_model("SVM_KNN", {"C": 32.0, "gamma": "scale", "k": 1}).fit(impulse, phrases)
+    b = make_model("SVM_KNN", {"C": 32.0, "gamma": "scale", "k": 1}).fit(impulse, phrases)
+    assert a.force_to_phrase(impulse) == b.force_to_phrase(impulse)
+    np.testing.assert_array_equal(a.phrase_to_force(phrases), b.phrase_to_force(phrases))
+
+
+def test_bad_input_is_a_clear_error():
+    impulse, phrases = synthetic(6, seed=5)
+    with pytest.raises(ValueError, match=r"shape \(n, 768\)"):
+        SvmKnn().fit(impulse[:, :100], phrases)
+    with pytest.raises(ValueError, match="6 impulse rows but 5 phrases"):
+        SvmKnn().fit(impulse, phrases[:5])
+    impulse[2, 7] = np.nan
+    with pytest.raises(ValueError, match="row 2"):
+        SvmKnn().fit(impulse, phrases)
+
+
+def test_load_refuses_types_outside_the_allow_list(fitted, tmp_path):
+    folder = tmp_path / "SVM_KNN"
+    fitted.save(folder)
+    skops.io.dump({"modifier": collections.Counter(a=1)}, folder / "model.skops")
+    with pytest.raises(ValueError, match=r"model\.skops: refusing to load types .*collections\.Counter"):
+        SvmKnn.load(folder)
