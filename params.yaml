@@ -54,6 +54,7 @@ DAE_B:
   temperature: 0.1               # infonce
   margin: 1.0                    # margin form: m
   lambda: 0.01                   # margin form: negative-pair weight
+  margin_sign: -1.0              # margin form: -1 = the paper's formula as written (rewards negatives inside m), +1 = usual hinge
   seed: 0
 
 DAE_S:
@@ -70,10 +71,12 @@ DAE_S:
   temperature: 0.1
   margin: 1.0
   lambda: 0.01
+  margin_sign: -1.0
   seed: 0
 
 train:
   threads: 1                     # torch threads per training process
+  precision: fp32                # fp32 (faithful) | bf16 (matmuls in bfloat16 autocast, fp32 master weights)
 
 # ---- experiments (SPEC §7) ----
 eval:
@@ -95,7 +98,7 @@ translate:
   sigma: 0.5                     # open-vocabulary threshold on SBERT cosine similarity (SPEC §4)
   smooth: 9                      # moving-average window (steps) for force = d(impulse)/dt
 
-tracking:
-  enabled: true
-  experiment: forcelang
-  on_error: warn                 # warn | fail when the tracking store is unreachable
+tracking:                        # store: MLFLOW_TRACKING_URI, else sqlite <repo>/mlflow.db (UI: make mlflow-ui)
+  enabled: true                  # false: stages log nothing and never import mlflow
+  experiment: forcelang          # MLflow experiment holding one parent run per dvc repro / dvc exp run
+  on_error: warn                 # warn | fail when the tracking store is unreachable (outputs are written either way)
