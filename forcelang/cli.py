@@ -52,8 +52,8 @@ def import_pickles(
 @app.command("add-participant")
 def add_participant(
     src: Path = typer.Argument(..., help="A participant folder (trials.csv + forces.csv) or one user's pickle files."),
-    participant_id: Optional[str] = typer.Option(None, "--id", help="Folder name in the raw folder (default: next free pNN)."),
-    raw_dir: Optional[Path] = typer.Option(None, "--raw-dir", help="Raw folder (default: data.raw_dir in params.yaml)."),
+    participant_id: Optional[str] = typer.Option(None, "--id", help="Folder name (default: next free pNN)."),
+    raw_dir: Optional[Path] = typer.Option(None, "--raw-dir", help="Raw folder (default: params.yaml data.raw_dir)."),
 ) -> None:
     """Validate one participant's data and copy it into the raw folder; nothing is copied if anything is wrong."""
     from forcelang import io

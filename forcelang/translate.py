@@ -1,0 +1,394 @@
+"""The Python API behind ``forcelang translate`` and ``forcelang describe``: trained translators used on new input.
+
+Where it sits: at the end of the data flow, ``train@MODEL -> models/<MODEL>/ -> ForceLanguage``. ``translate`` maps an
+open-vocabulary text to its MVV phrase (SPEC §4: SBERT similarity above ``translate.sigma``, else the empty phrase)
+and the phrase to a 256-step force profile in newtons; ``describe`` reads a force recording, preprocesses it exactly
+as the pipeline does (``preprocess.*``) and returns the model's phrase.
+
+Units: models work in the pipeline's scaled units. A predicted impulse is mapped back to newtons with a reference
+scale, the median participant scale of the normalize stage (``data/interim/norm_stats.csv`` of the project that
+trained the model), i.e. a typical participant's strength. A recording to describe is divided by its own statistic
+(its largest |F| for ``preprocess.normalize: max_abs``, its RMS for ``rms``, 1 for ``none``): one recording is
+treated as one participant, as the normalize stage treats each participant's trials. The empty phrase yields a zero
+profile: it means "no instruction", the paper's "minimal force output", and the training data need not hold it
+(neither the simulated nor the digitized data do); conversely a recording without any force describes as the empty
+phrase.
+
+Example::
+
+    fl = ForceLanguage.load("models", "DAE_S")
+    result = fl.translate("move to the right and up")   # result.phrase == ("", "right-up"); result.force (256, 3) N
+    for d in ForceLanguage.load("models", "DAE_B").describe_csv("push.csv"):
+        print(d)                                                 # push.csv: Move right and up. ('', 'right-up')
+"""
+
+from __future__ import annotations
+
+import csv
+import io as stdio
+import os
+import re
+import tempfile
+import warnings
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from forcelang import io, sbert, vocab
+from forcelang.models import Translator, load_model
+from forcelang.phrases import PhraseTable, open_vocabulary
+from forcelang.preprocess import impulse_to_force, participant_scales, preprocess_recording, resample_trial
+from forcelang.rawdata import FORCES, TRIALS, Problem, RawDataError, read_participant
+from forcelang.schemas import FORCES_COLUMNS, TRIALS_COLUMNS
+from forcelang.vocab import Phrase
+
+if TYPE_CHECKING:
+    from sentence_transformers import SentenceTransformer
+
+EMPTY: Phrase = ("", "")
+NORM_STATS = Path("data") / "interim" / "norm_stats.csv"
+SAMPLE_COLUMNS: tuple[str, ...] = ("t", "fx", "fy", "fz")
+AXIS_COLOURS: dict[str, str] = {"fx": "red", "fy": "green", "fz": "blue"}
+#: The procedure and trial a plain t,fx,fy,fz recording is validated as (never shown to the user).
+_PLAIN_KEY = ("phrase_to_force", "0")
+
+
+def phrase_label(phrase: Phrase) -> str:
+    """``Move quickly left.``, or ``(empty phrase)``."""
+    return vocab.phrase_text(*phrase) or "(empty phrase)"
+
+
+@dataclass(frozen=True)
+class TranslationResult:
+    """One text translated: its MVV phrase, the SBERT similarity to the best MVV phrase, and the force profile."""
+
+    text: str
+    phrase: Phrase
+    similarity: float
+    t: np.ndarray  # (steps,) s
+    force: np.ndarray  # (steps, 3) N: fx, fy, fz
+    impulse: np.ndarray  # (steps, 3) N·s: Jx, Jy, Jz
+
+    @property
+    def phrase_text(self) -> str:
+        return phrase_label(self.phrase)
+
+    def frame(self) -> pd.DataFrame:
+        """The profile as a table with columns ``t, fx, fy, fz``."""
+        return pd.DataFrame({"t": self.t, **{a: self.force[:, i] for i, a in enumerate(("fx", "fy", "fz"))}})
+
+
+@dataclass(frozen=True)
+class Description:
+    """The phrase a model gives one recording; ``procedure``/``trial`` name the trial of a raw ``forces.csv``."""
+
+    source: str
+    phrase: Phrase
+    procedure: str | None = None
+    trial: int | None = None
+
+    def __str__(self) -> str:
+        where = self.source if self.trial is None else f"{self.source} {self.procedure} trial {self.trial}"
+        return f"{where}: {phrase_label(self.phrase)} {self.phrase!r}"
+
+
+class ForceLanguage:
+    """A trained translator with the params it is used with: ``translate`` text, ``describe`` force recordings."""
+
+    def __init__(self, *, translator: Translator, params: Mapping[str, Any], reference_scale: float) -> None:
+        if not np.isfinite(reference_scale) or reference_scale <= 0:
+            raise ValueError(f"reference_scale must be a positive number of newtons, got {reference_scale}")
+        self.translator = translator
+        self.params = params
+        self.reference_scale = float(reference_scale)
+        self._encoder: SentenceTransformer | None = None
+        self._table: PhraseTable | None = None
+
+    @classmethod
+    def load(
+        cls,
+        models_dir: str | os.PathLike = "models",
+        model: str = "DAE_S",
+        *,
+        params: Mapping[str, Any] | str | os.PathLike | None = None,
+        reference_scale: float | None = None,
+    ) -> "ForceLanguage":
+        """The model in ``models_dir/model`` (written by ``dvc repro train@<model>``).
+
+        ``params``: a dict or a params.yaml path; default the ``params.yaml`` beside ``models_dir`` (the project
+        root). ``reference_scale`` (N) maps predictions to newtons; default the median scale in
+        ``data/interim/norm_stats.csv`` beside ``models_dir``.
+        """
+        models_dir = Path(models_dir)
+        root = models_dir.resolve().parent
+        folder = models_dir / model
+        if not (folder / "config.json").is_file():
+            raise FileNotFoundError(f"{folder}: no trained model; run `dvc repro train@{model}` first "
+                                    f"(or pass --models-dir)")
+        if params is None or isinstance(params, (str, os.PathLike)):
+            params = io.load_params(params or root / "params.yaml")
+        if reference_scale is None:
+            reference_scale = median_scale(root / NORM_STATS)
+        return cls(translator=load_model(folder), params=params, reference_scale=reference_scale)
+
+    # ---- settings
+    @property
+    def duration(self) -> float:
+        return float(self.params["preprocess"]["duration"])
+
+    @property
+    def steps(self) -> int:
+        return int(self.params["preprocess"]["steps"])
+
+    @property
+    def normalize(self) -> str:
+        return str(self.params["preprocess"]["normalize"])
+
+    # ---- text -> phrase -> force
+    def phrase_table(self) -> PhraseTable:
+        """The MVV candidates for open vocabulary: a ``*_S`` model's own table, else the 235 MVV phrases encoded
+        with ``embed.sbert_model``."""
+        if self._table is None:
+            own = getattr(self.translator, "phrase_table", None)
+            self._table = own if own is not None else PhraseTable.encode(self.encoder())
+        return self._table
+
+    def encoder(self) -> "SentenceTransformer":
+        if self._encoder is None:
+            name = str(self.params["embed"]["sbert_model"])
+            self._encoder = sbert.load_encoder(name)
+            own = getattr(self.translator, "phrase_table", None)
+            if own is not None and own.model != sbert.model_id(name):
+                warnings.warn(f"model {self.translator.name} was trained with phrase vectors of {own.model!r} but "
+                              f"embed.sbert_model is {name!r}; open-vocabulary similarities compare the two",
+                              stacklevel=2)
+        return self._encoder
+
+    def map_texts(self, texts: Sequence[str]) -> list[tuple[Phrase, float]]:
+        """SPEC §4 open-vocabulary mapping of each text: ``(MVV phrase or empty, best similarity)``."""
+        sigma = float(self.params["translate"]["sigma"])
+        return open_vocabulary(list(texts), encoder=self.encoder(), table=self.phrase_table(), sigma=sigma)
+
+    def phrase_to_force(self, phrases: Sequence[Phrase]) -> tuple[np.ndarray, np.ndarray]:
+        """Force (n, steps, 3) in N and impulse (n, steps, 3) in N·s of each phrase; zeros for the empty phrase."""
+        phrases = [tuple(p) for p in phrases]
+        impulse = np.zeros((len(phrases), 3 * self.steps))
+        asked = [i for i, p in enumerate(phrases) if p != EMPTY]
+        if asked:
+            impulse[asked] = self.translator.phrase_to_force([phrases[i] for i in asked])
+        impulse *= self.reference_scale
+        smooth = int(self.params["translate"]["smooth"])
+        force = impulse_to_force(impulse, duration=self.duration, smooth=smooth)
+        return force.transpose(0, 2, 1), impulse.reshape(len(phrases), 3, self.steps).transpose(0, 2, 1)
+
+    def translate_many(self, texts: Sequence[str]) -> list[TranslationResult]:
+        mapped = self.map_texts(texts)
+        force, impulse = self.phrase_to_force([p for p, _ in mapped])
+        t = np.linspace(0.0, self.duration, self.steps)
+        return [TranslationResult(text=str(text), phrase=phrase, similarity=similarity, t=t, force=force[i],
+                                  impulse=impulse[i])
+                for i, (text, (phrase, similarity)) in enumerate(zip(texts, mapped))]
+
+    def translate(self, text: str) -> TranslationResult:
+        return self.translate_many([text])[0]
+
+    # ---- force -> phrase
+    def describe(self, t: np.ndarray, forces: np.ndarray, *, scale: float | None = None) -> Phrase:
+        """The phrase of one recording: ``t`` (n,) s, ``forces`` (n, 3) N; ``scale`` defaults to the recording's
+        own ``preprocess.normalize`` statistic. A recording without any force is the empty phrase."""
+        return self._describe([(np.asarray(t, dtype=float), np.asarray(forces, dtype=float))], scale=scale)[0]
+
+    def describe_csv(self, path: str | os.PathLike) -> list[Description]:
+        """Describe a CSV of ``t,fx,fy,fz`` (one recording) or a raw ``forces.csv`` (every trial in it, all scaled
+        by the file's statistic, as the normalize stage scales one participant's trials).
+
+        The file is checked by the ingest validator; raises :class:`RawDataError` listing every problem.
+        """
+        path = Path(path)
+        recordings = read_recordings(path)
+        problems = []
+        for procedure, trial, t, forces in recordings:
+            try:
+                resample_trial(t, forces, duration=self.duration, steps=self.steps)
+            except ValueError as err:
+                where = "" if trial is None else f"{procedure} trial {trial}: "
+                problems.append(Problem(str(path), None, None, f"{where}{err}", procedure=procedure, trial=trial))
+        if problems:
+            raise RawDataError(problems, summary=f"problem(s) in {path}")
+        phrases = self._describe([(t, forces) for _, _, t, forces in recordings])
+        return [Description(source=str(path), phrase=phrase, procedure=procedure, trial=trial)
+                for (procedure, trial, _, _), phrase in zip(recordings, phrases)]
+
+    def _describe(self, recordings: Sequence[tuple[np.ndarray, np.ndarray]], *,
+                  scale: float | None = None) -> list[Phrase]:
+        """Phrases of (t, forces) recordings scaled together; all-zero recordings are the empty phrase (the
+        counterpart of translate's zero profile; max_abs scaling is undefined for them)."""
+        phrases = [EMPTY] * len(recordings)
+        moving = [i for i, (_, forces) in enumerate(recordings) if np.any(forces)]
+        if not moving:
+            return phrases
+        if scale is None:
+            scale = recording_scale([recordings[i][1] for i in moving], self.normalize)
+        inputs = np.stack([preprocess_recording(*recordings[i], scale=scale, duration=self.duration, steps=self.steps)
+                           for i in moving])
+        for i, phrase in zip(moving, self.translator.force_to_phrase(inputs)):
+            phrases[i] = phrase
+        return phrases
+
+
+def median_scale(norm_stats: str | os.PathLike) -> float:
+    """The median participant scale (N) of a ``norm_stats.csv``: the reference for predictions in newtons."""
+    norm_stats = Path(norm_stats)
+    if not norm_stats.is_file():
+        raise FileNotFoundError(f"{norm_stats}: missing; it maps model outputs back to newtons. Run `dvc repro "
+                                "normalize` in the project that trained the model, or pass a reference scale")
+    scales = pd.read_csv(norm_stats)["scale"].to_numpy(dtype=float)
+    if scales.size == 0:
+        raise ValueError(f"{norm_stats}: no participant scales")
+    return float(np.median(scales))
+
+
+def recording_scale(forces: Sequence[np.ndarray], method: str) -> float:
+    """The normalize stage's statistic over the samples of ``forces`` (one participant's recordings)."""
+    table = pd.DataFrame({"participant": ["recording"] * len(forces)})
+    for i, axis in enumerate(("fx", "fy", "fz")):
+        table[axis] = [np.asarray(f, dtype=float)[:, i] for f in forces]
+    return float(participant_scales(table, method)["scale"].iloc[0])
+
+
+# ------------------------------------------------------------------------------------------ reading recordings
+
+
+def read_recordings(path: str | os.PathLike) -> list[tuple[str | None, int | None, np.ndarray, np.ndarray]]:
+    """``(procedure, trial, t (n,), forces (n, 3))`` per recording of a CSV, checked by the ingest validator.
+
+    A file whose header names neither ``procedure`` nor ``trial`` is one recording with columns ``t,fx,fy,fz``
+    (procedure and trial None); otherwise it must be a raw ``forces.csv`` (SPEC §2) and each trial is one recording.
+    Problems name this file, its rows and columns; raises :class:`RawDataError` listing all of them.
+    """
+    path = Path(path)
+    with tempfile.TemporaryDirectory(prefix="forcelang-describe-") as scratch:
+        folder = Path(scratch) / "recording"
+        folder.mkdir()
+        plain, problems = _stage(path, folder)
+        if not problems:
+            table, found = read_participant(folder)
+            problems = [_as_user_problem(p, path, plain) for p in found if Path(p.file).name == FORCES]
+            if not problems and table.empty:
+                problems = [Problem(str(path), None, None, "no samples: expected data rows after the header")]
+        if problems:
+            raise RawDataError(problems, summary=f"problem(s) in {path}")
+    return [(None if plain else row.procedure, None if plain else int(row.trial), np.asarray(row.t, dtype=float),
+             np.column_stack([row.fx, row.fy, row.fz])) for row in table.itertuples(index=False)]
+
+
+def _stage(path: Path, folder: Path) -> tuple[bool, list[Problem]]:
+    """Write ``folder/{trials,forces}.csv`` so the ingest validator can check ``path``; True for a plain recording."""
+    data = path.read_bytes() if path.is_file() else None
+    try:
+        text = None if data is None or b"\0" in data else data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = None
+    header = next(csv.reader(stdio.StringIO(text)), []) if text else []
+    if text is None or "procedure" in header or "trial" in header or not header:
+        if data is None:
+            return False, [Problem(str(path), None, None, "no such file: expected a CSV with columns t,fx,fy,fz "
+                                                          f"or {','.join(FORCES_COLUMNS)}")]
+        (folder / FORCES).write_bytes(data)
+        _write_trials(folder, _trial_keys(text, header) if text else [])
+        return False, []
+    problems = _plain_header_problems(path, header)
+    lines = text.replace("\r\n", "\n").split("\n")
+    body = [f"{','.join(_PLAIN_KEY)},{line}" if line.strip() else line for line in lines[1:]]
+    if not problems and not any(line.strip() for line in lines[1:]):
+        problems.append(Problem(str(path), None, None, "no samples: expected data rows t,fx,fy,fz after the header"))
+    (folder / FORCES).write_text("\n".join([f"procedure,trial,{lines[0]}", *body]), encoding="utf-8")
+    _write_trials(folder, [_PLAIN_KEY])
+    return True, problems
+
+
+def _plain_header_problems(path: Path, header: list[str]) -> list[Problem]:
+    expected = ",".join(SAMPLE_COLUMNS)
+    problems = [Problem(str(path), 1, name, f"missing column {name!r}: expected columns {expected} (or the raw "
+                                            f"forces.csv layout {','.join(FORCES_COLUMNS)}), found {','.join(header)}")
+                for name in SAMPLE_COLUMNS if name not in header]
+    problems += [Problem(str(path), 1, name, f"unexpected column {name!r}: expected only {expected}")
+                 for name in dict.fromkeys(header) if name not in SAMPLE_COLUMNS]
+    problems += [Problem(str(path), 1, name, f"duplicate column {name!r}: expected each of {expected} once")
+                 for name in dict.fromkeys(header) if header.count(name) > 1]
+    return problems
+
+
+def _trial_keys(text: str, header: list[str]) -> list[tuple[str, str]]:
+    """Distinct (procedure, trial) cells of a raw forces.csv, so that the staged trials.csv lists each trial once."""
+    if "procedure" not in header or "trial" not in header:
+        return []
+    keys: dict[tuple[str, str], None] = {}
+    for row in csv.DictReader(stdio.StringIO(text)):
+        trial = str(row.get("trial") or "")
+        try:
+            number = float(trial)
+            trial = str(int(number)) if number.is_integer() else trial
+        except ValueError:
+            pass
+        keys.setdefault((str(row.get("procedure") or ""), trial), None)
+    return list(keys)
+
+
+def _write_trials(folder: Path, keys: Sequence[tuple[str, str]]) -> None:
+    with open(folder / TRIALS, "w", newline="", encoding="utf-8") as fh:
+        writer = csv.writer(fh, lineterminator="\n")
+        writer.writerow(TRIALS_COLUMNS)
+        writer.writerows([procedure, trial, "", "", ""] for procedure, trial in keys)
+
+
+_FIELDS = re.compile(r"expected (\d+) comma-separated fields \(procedure,trial,([^)]*)\), found (\d+)")
+
+
+def _as_user_problem(problem: Problem, path: Path, plain: bool) -> Problem:
+    """A problem of the staged copy, told about the user's file (and, for a plain recording, its 4 columns)."""
+    message = problem.message
+    if plain:
+        message = _FIELDS.sub(lambda m: f"expected {int(m[1]) - 2} comma-separated fields ({m[2]}), "
+                                        f"found {int(m[3]) - 2}", message)
+        message = message.replace(f" within {_PLAIN_KEY[0]} trial {_PLAIN_KEY[1]}", "")
+        return replace(problem, file=str(path), message=message, procedure=None, trial=None)
+    return replace(problem, file=str(path))
+
+
+# ------------------------------------------------------------------------------------------------- outputs
+
+
+def slug(text: str, *, taken: set[str] | None = None) -> str:
+    """A file name stem for ``text`` (lower-case words joined by '-', at most 60 characters), unique in ``taken``."""
+    base = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:60].strip("-") or "text"
+    name, n = base, 2
+    while taken is not None and name in taken:
+        name, n = f"{base}-{n}", n + 1
+    if taken is not None:
+        taken.add(name)
+    return name
+
+
+def write_profile(result: TranslationResult, out_dir: str | os.PathLike, name: str) -> tuple[Path, Path]:
+    """``out_dir/<name>.csv`` (t, fx, fy, fz in N) and ``out_dir/<name>.png`` (the three axes over time)."""
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend, no global figure state
+
+    out_dir = Path(out_dir)
+    csv_path, png_path = out_dir / f"{name}.csv", out_dir / f"{name}.png"
+    frame = result.frame()
+    io.write_csv(csv_path, frame)
+    fig = Figure(figsize=(6.4, 3.6), layout="constrained")
+    ax = fig.add_subplot()
+    for axis, colour in AXIS_COLOURS.items():
+        ax.plot(frame["t"], frame[axis], color=colour, label=axis)
+    ax.axhline(0.0, color="0.6", linewidth=0.8)
+    ax.set(xlim=(0.0, float(frame["t"].iloc[-1])), xlabel="t (s)", ylabel="force (N)",
+           title=f"{result.text} -> {result.phrase_text}")
+    ax.legend(loc="upper right")
+    with io.atomic_path(png_path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    return csv_path, png_path

@@ -1,0 +1,137 @@
+"""``forcelang translate`` / ``describe`` and the ``ForceLanguage`` API, against small models trained here.
+
+One module-wide project: 3 simulated participants, norm_stats.csv from the normalize step, and DAE_S and DAE_B
+trained (300 epochs, hidden layers 128-64) and saved under ``models/`` beside a ``params.yaml``, as
+``dvc repro train@MODEL`` leaves them.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from forcelang import io, sbert
+from forcelang.cli import app
+from forcelang.models import make_model, save_model
+from forcelang.models.training import set_threads
+from forcelang.phrases import PhraseTable, dataset_phrases
+from forcelang.preprocess import normalize, profiles
+from forcelang.rawdata import RawDataError, load_raw
+from forcelang.simulate import simulate_study
+from forcelang.translate import ForceLanguage, median_scale
+
+REPO = Path(__file__).resolve().parents[1]
+#: A tiny configuration of the pipeline's networks: the round trip needs a working model, not the paper's size.
+TINY = {"epochs": 300, "hidden": [128, 64]}
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    set_threads(1)  # as the train stage does
+    root = tmp_path_factory.mktemp("project")
+    params = io.load_params(REPO / "params.yaml")
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False), encoding="utf-8")
+    simulate_study(root / "data" / "raw", participants=3, seed=0)
+    table, _ = load_raw(root / "data" / "raw")
+    normalized, stats = normalize(table, procedures=params["data"]["procedures"],
+                                  method=params["preprocess"]["normalize"])
+    io.write_csv(root / "data" / "interim" / "norm_stats.csv", stats)
+    impulse, _, _, index = profiles(normalized, stats=stats, duration=params["preprocess"]["duration"],
+                                    steps=params["preprocess"]["steps"])
+    phrases = list(zip(index["modifier"], index["direction"]))
+    name = params["embed"]["sbert_model"]
+    table = PhraseTable.encode(sbert.load_encoder(name), extra_texts=dataset_phrases(index), model=sbert.model_id(name))
+    for model in ("DAE_S", "DAE_B"):
+        translator = make_model(model, {**params[model], **TINY}, phrase_table=table)
+        save_model(translator.fit(impulse, phrases), root / "models" / model)
+    return root
+
+
+def test_nonsense_text_gives_the_empty_phrase_and_zero_force(project, tmp_path):
+    fl = ForceLanguage.load(project / "models", "DAE_S")
+    result = fl.translate("I like apples.")
+    assert result.phrase == ("", "") and result.phrase_text == "(empty phrase)"
+    assert result.similarity <= fl.params["translate"]["sigma"]
+    assert result.force.shape == (256, 3) and result.impulse.shape == (256, 3)
+    assert not result.force.any() and not result.impulse.any()
+    assert result.t[0] == 0.0 and result.t[-1] == 4.0
+    result.frame().to_csv(tmp_path / "still.csv", index=False)  # and back: no force is the empty phrase
+    [description] = ForceLanguage.load(project / "models", "DAE_B").describe_csv(tmp_path / "still.csv")
+    assert description.phrase == ("", "")
+
+
+def test_translate_cli_writes_a_profile_in_newtons_and_a_plot(project, tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["translate", "move left", "I like apples.", "--models-dir",
+                                      str(project / "models"), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "'move left' -> Move left. ('', 'left') (similarity 0." in result.output
+    assert sorted(p.name for p in out.iterdir()) == ["i-like-apples.csv", "i-like-apples.png", "move-left.csv",
+                                                     "move-left.png"]
+    left = pd.read_csv(out / "move-left.csv")
+    assert list(left.columns) == ["t", "fx", "fy", "fz"] and len(left) == 256
+    assert np.allclose(left["t"], np.linspace(0.0, 4.0, 256))
+    # A left push, at a typical participant's strength: the median scale of norm_stats.csv (newtons).
+    peak = left[["fx", "fy", "fz"]].abs().max()
+    assert peak.idxmax() == "fx" and left["fx"].mean() < 0
+    assert 0.2 * median_scale(project / "data/interim/norm_stats.csv") < peak["fx"]
+    assert (out / "move-left.png").read_bytes().startswith(b"\x89PNG")
+
+
+@pytest.mark.parametrize("text, direction", [("move left", "left"), ("push up", "up"), ("go forward", "forward")])
+def test_describe_of_translate_output_returns_the_same_direction(project, tmp_path, text, direction):
+    translated = ForceLanguage.load(project / "models", "DAE_S").translate(text)
+    assert translated.phrase[1] == direction
+    frame = translated.frame()
+    irregular = frame.iloc[np.r_[0:100:3, 100:256:2]]  # another, uneven sampling of the same profile
+    irregular.to_csv(tmp_path / "push.csv", index=False)
+    fl = ForceLanguage.load(project / "models", "DAE_B")
+    [description] = fl.describe_csv(tmp_path / "push.csv")
+    assert description.phrase[1] == direction
+    assert str(description).startswith(f"{tmp_path / 'push.csv'}: Move ")
+    assert fl.describe(irregular["t"], irregular[["fx", "fy", "fz"]]) == description.phrase
+
+
+def test_describe_reads_every_trial_of_a_raw_forces_csv(project):
+    forces = project / "data" / "raw" / "p00" / "forces.csv"
+    result = CliRunner().invoke(app, ["describe", str(forces), "--models-dir", str(project / "models")])
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert len(lines) == 84
+    assert lines[0].startswith(f"{forces} force_to_phrase trial 0: ")
+
+
+def test_describe_reports_bad_files_with_file_row_and_column(project, tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,fx,fy,fz\n0.0,0,0,0\n0.1,abc,0,0\n0.2,1,0,0\n0.2,1,0,0\n0.3,1,2\n", encoding="utf-8")
+    missing = tmp_path / "missing.csv"
+    missing.write_text("t,fx,fy\n0.0,1,2\n", encoding="utf-8")
+    raw_layout = tmp_path / "forces.csv"
+    raw_layout.write_text("procedure,trial,t,fx,fy,fz\nphrase_to_force,x,0.0,1,0,0\n", encoding="utf-8")
+    result = CliRunner().invoke(app, ["describe", str(bad), str(missing), str(raw_layout), "--models-dir",
+                                      str(project / "models")])
+    assert result.exit_code == 1
+    assert f"{bad}, row 3, column fx: expected a finite number, found 'abc'" in result.output
+    assert f"{bad}, row 5, column t: time not strictly increasing: expected t > 0.2 (row 4), found 0.2" in result.output
+    assert f"{bad}, row 6: expected 4 comma-separated fields (t,fx,fy,fz), found 3" in result.output
+    assert f"{missing}, row 1, column fz: missing column 'fz'" in result.output
+    assert f"{raw_layout}, row 2, column trial: expected an integer trial id, found 'x'" in result.output
+    with pytest.raises(RawDataError, match="no such file"):
+        ForceLanguage.load(project / "models", "DAE_B").describe_csv(tmp_path / "absent.csv")
+
+
+def test_load_names_what_is_missing(project, tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"dvc repro train@DMLP_B"):
+        ForceLanguage.load(project / "models", "DMLP_B")
+    bare = tmp_path / "models"
+    shutil.copytree(project / "models" / "DAE_B", bare / "DAE_B")
+    with pytest.raises(FileNotFoundError, match="norm_stats.csv"):
+        ForceLanguage.load(bare, "DAE_B", params=project / "params.yaml")
+    fl = ForceLanguage.load(bare, "DAE_B", params=project / "params.yaml", reference_scale=10.0)
+    assert fl.reference_scale == 10.0
