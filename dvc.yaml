@@ -9,6 +9,7 @@ stages:
       - stages/ingest.py
       - forcelang/rawdata.py
       - forcelang/schemas.py
+      - forcelang/vocab.py
     params:
       - data.raw_dir
       - data.on_invalid
@@ -35,6 +36,7 @@ stages:
     cmd: python -m stages.resample
     deps:
       - data/interim/normalized.parquet
+      - data/interim/norm_stats.csv
       - stages/resample.py
       - forcelang/preprocess.py
     params:
@@ -51,8 +53,10 @@ stages:
       - stages/embed.py
       - forcelang/phrases.py
       - forcelang/sbert.py
+      - forcelang/vocab.py
     params:
       - embed.sbert_model
+      - embed.batch_size
     outs:
       - data/processed/phrase_embeddings.npz
 
@@ -61,7 +65,8 @@ stages:
     deps:
       - stages/embed_words.py
       - forcelang/sbert.py
-      - forcelang/metrics.py
+      - forcelang/phrases.py
+      - forcelang/vocab.py
     params:
       - metrics.sbert_model
     outs:
@@ -73,6 +78,7 @@ stages:
       - data/processed/index.parquet
       - stages/splits.py
       - forcelang/splits.py
+      - forcelang/vocab.py
     params:
       - eval.seed
       - eval.settings
@@ -99,9 +105,11 @@ stages:
       - forcelang/metrics.py
       - forcelang/models
       - forcelang/phrases.py
+      - forcelang/vocab.py
     params:
       - ${item.model}
       - train.threads
+      - train.precision
     outs:
       - reports/eval/${item.setting}/${item.model}:
           persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
@@ -122,9 +130,11 @@ stages:
       - forcelang/metrics.py
       - forcelang/models
       - forcelang/phrases.py
+      - forcelang/vocab.py
     params:
       - ${item.model}
       - train.threads
+      - train.precision
     outs:
       - reports/eval/${item.setting}/${item.model}:
           persist: true
@@ -135,9 +145,10 @@ stages:
       - reports/eval
       - data/processed/index.parquet
       - data/processed/profiles.npz
-      - data/interim/norm_stats.csv
       - stages/report.py
       - forcelang/report.py
+      - forcelang/metrics.py
+      - forcelang/vocab.py
     params:
       - eval.settings
       - eval.models
@@ -145,6 +156,8 @@ stages:
       - reports/results.parquet:
           cache: false
       - reports/figures:
+          cache: false
+      - reports/examples.csv:
           cache: false
       - reports/README.md:
           cache: false
@@ -166,10 +179,10 @@ stages:
     params:
       - ${item.model}
       - train.threads
+      - train.precision
     outs:
       - models/${item.model}
 
+# Every figure of the report stage (heatmaps per setting and per held-out word, example translations).
 plots:
-  - reports/figures/in_distribution.png
-  - reports/figures/ood_modifier.png
-  - reports/figures/ood_direction.png
+  - reports/figures

@@ -1,0 +1,293 @@
+"""Fit and score one model on every split of one setting: worker pool, per-split checkpoints, the stage's outputs.
+
+Where it sits: ``python -m stages.evaluate SETTING MODEL`` (the ``evaluate_{b,s}@(setting, model)`` stages) calls
+:func:`evaluate_setting` with the splits of ``data/processed/splits.json``. For each split a worker process trains
+``MODEL`` on the train rows (scaled units, seed from :func:`split_seed`), predicts the test rows both ways, maps the
+predicted impulses back to newton-seconds with each test trial's own participant ``scale`` and scores them with
+:func:`forcelang.metrics.score`. Outputs in ``reports/eval/<setting>/<MODEL>/``:
+
+- ``splits.parquet``: setting, split, held_out, model, metric, value — the mean of each metric over a split's test
+  trials (5 rows per split);
+- ``trials.parquet``: one row per (split, test trial): split, held_out, row, participant, trial, modifier,
+  direction (true), pred_modifier, pred_direction, FPAcc, FDAcc, ModSim, DirSim, PhraseSim;
+- ``predictions.npz``: ``split`` (m,) str, ``row`` (m,) int64, ``impulse`` float32 (m, 768) predicted
+  phrase->force impulse in N·s, in the order of ``trials.parquet``;
+- ``checkpoints/<split>.npz`` + ``<split>.json``: a finished split. The json (written last) holds the split's
+  :func:`split_key`; a rerun reuses a split only when its key matches, so an interrupted stage resumes and a
+  changed param or input refits. Checkpoints of splits that left the setting are removed.
+
+Results never depend on the number of workers: every split runs with the same torch thread count
+(``train.threads``) and its own seed.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from forcelang import io, metrics
+from forcelang.progress import bar
+
+CHECKPOINTS = "checkpoints"
+
+
+@dataclass(frozen=True)
+class Inputs:
+    """The files an evaluation reads (``phrases`` only for the ``*_S`` models)."""
+
+    profiles: Path
+    index: Path
+    words: Path
+    phrases: Path | None = None
+
+    def hashes(self) -> dict[str, str]:
+        """sha256 of each input file's content, by role."""
+        files = {"profiles": self.profiles, "index": self.index, "words": self.words}
+        if self.phrases is not None:
+            files["phrases"] = self.phrases
+        out = {}
+        for role, path in files.items():
+            with open(path, "rb") as fh:
+                out[role] = hashlib.file_digest(fh, "sha256").hexdigest()
+        return out
+
+
+def uses_phrase_table(model: str) -> bool:
+    """The SBERT models (``*_S``) read ``phrase_embeddings.npz``; the binary ones do not."""
+    return model.endswith("_S")
+
+
+def split_seed(base_seed: int, setting: str, split_index: int) -> int:
+    """Deterministic per-split training seed from the model's ``seed`` param, the setting and the split index."""
+    digest = hashlib.sha256(f"{int(base_seed)}|{setting}|{int(split_index)}".encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def split_key(
+    *, split: Mapping[str, Any], model: str, model_params: Mapping[str, Any], train_params: Mapping[str, Any],
+    hashes: Mapping[str, str], seed: int,
+) -> str:
+    """Hash of everything a split's result depends on: rows, model + params, threads/precision, input contents."""
+    payload = {
+        "train": split["train"], "test": split["test"], "model": model, "params": dict(model_params),
+        "threads": train_params.get("threads"), "precision": train_params.get("precision"),
+        "inputs": dict(sorted(hashes.items())), "seed": seed,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def checkpoint_stem(name: str) -> str:
+    """File-safe checkpoint name of a split (participant folder names may hold any character)."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+@dataclass
+class EvalSummary:
+    """What :func:`evaluate_setting` did: split names fitted now and reused from checkpoints."""
+
+    fitted: list[str] = field(default_factory=list)
+    reused: list[str] = field(default_factory=list)
+    split_means: pd.DataFrame | None = None
+
+
+@functools.lru_cache(maxsize=2)
+def _load_data(inputs: Inputs, _hashes: tuple) -> dict[str, Any]:
+    """Loaded once per worker process (keyed by the input hashes, so a changed file is reread)."""
+    from forcelang.phrases import PhraseTable
+
+    profiles = io.load_npz(inputs.profiles)
+    index = pd.read_parquet(inputs.index)
+    if len(index) != len(profiles["impulse"]):
+        raise ValueError(f"{inputs.index}: {len(index)} rows but {inputs.profiles} holds "
+                         f"{len(profiles['impulse'])} profiles")
+    return {
+        "impulse": np.asarray(profiles["impulse"], dtype=np.float32),
+        "index": index,
+        "position": pd.Index(index["row"].to_numpy()),
+        "words": metrics.WordTable.from_npz(inputs.words),
+        "phrases": PhraseTable.from_npz(inputs.phrases) if inputs.phrases is not None else None,
+    }
+
+
+def _positions(data: dict[str, Any], rows: Sequence[int], name: str) -> np.ndarray:
+    pos = data["position"].get_indexer(np.asarray(rows))
+    if (pos < 0).any():
+        raise ValueError(f"split {name!r}: rows {np.asarray(rows)[pos < 0][:5].tolist()} are not in index.parquet")
+    return pos
+
+
+def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
+    """Train on one split's train rows, score its test rows, write its checkpoint; runs inside a worker."""
+    from forcelang.models import make_model
+    from forcelang.models.training import set_threads
+
+    set_threads(int(task["threads"]))
+    data = _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
+    split = task["split"]
+    train = _positions(data, split["train"], split["name"])
+    test = _positions(data, split["test"], split["name"])
+    index = data["index"]
+    phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
+    start = time.perf_counter()
+    model = make_model(task["model"], task["model_params"], phrase_table=data["phrases"], seed=task["seed"],
+                       precision=task["precision"])
+    model.fit(data["impulse"][train], [phrases[i] for i in train])
+    fit_seconds = time.perf_counter() - start
+    true_phrases = [phrases[i] for i in test]
+    scale = index["scale"].to_numpy(dtype=np.float64)[test][:, None]
+    pred_impulse = np.asarray(model.phrase_to_force(true_phrases), dtype=np.float64) * scale
+    pred_phrases = [tuple(p) for p in model.force_to_phrase(data["impulse"][test])]
+    true_impulse = data["impulse"][test].astype(np.float64) * scale
+    scores = metrics.score(pred_impulse=pred_impulse, true_impulse=true_impulse, pred_phrases=pred_phrases,
+                           true_phrases=true_phrases, table=data["words"])
+    folder = Path(task["checkpoints"])
+    stem = checkpoint_stem(split["name"])
+    io.save_npz(
+        folder / f"{stem}.npz",
+        row=np.asarray(split["test"], dtype=np.int64),
+        impulse=pred_impulse.astype(np.float32),
+        pred_modifier=np.array([m for m, _ in pred_phrases], dtype=str),
+        pred_direction=np.array([d for _, d in pred_phrases], dtype=str),
+        **{m: scores[m].to_numpy() for m in metrics.METRICS},
+    )
+    io.write_json(folder / f"{stem}.json", {
+        "key": task["key"], "name": split["name"], "held_out": split["held_out"], "model": task["model"],
+        "seed": task["seed"], "n_train": len(train), "n_test": len(test), "fit_seconds": round(fit_seconds, 3),
+    })
+    return {"name": split["name"], "fit_seconds": fit_seconds}
+
+
+def _reusable(folder: Path, stem: str, key: str) -> bool:
+    meta, arrays = folder / f"{stem}.json", folder / f"{stem}.npz"
+    if not (meta.exists() and arrays.exists()):
+        return False
+    try:
+        return io.read_json(meta).get("key") == key
+    except (OSError, ValueError):
+        return False
+
+
+def resolve_workers(workers: int | str, n_tasks: int) -> int:
+    n = (os.cpu_count() or 1) if workers == "auto" else int(workers)
+    if n < 1:
+        raise ValueError(f"eval.workers must be 'auto' or >= 1, got {workers!r}")
+    return max(1, min(n, n_tasks))
+
+
+def _run_tasks(tasks: list[dict], *, workers: int, threads: int, desc: str, progress: bool) -> None:
+    if not tasks:
+        return
+    n = resolve_workers(workers, len(tasks))
+    with bar(total=len(tasks), desc=desc, unit="split", disable=None if progress else True) as pbar:
+        if n == 1:
+            for task in tasks:
+                fit_and_score(task)
+                pbar.update(1)
+            return
+        from joblib import Parallel, delayed, parallel_config
+
+        # inner_max_num_threads caps OpenMP/MKL/BLAS threads in each loky worker (env vars set before import).
+        with parallel_config(backend="loky", inner_max_num_threads=threads):
+            results = Parallel(n_jobs=n, return_as="generator_unordered")(delayed(fit_and_score)(t) for t in tasks)
+            for _ in results:
+                pbar.update(1)
+
+
+def evaluate_setting(
+    setting: str,
+    model: str,
+    *,
+    splits: Sequence[Mapping[str, Any]],
+    params: Mapping[str, Any],
+    inputs: Inputs,
+    out_dir: str | os.PathLike,
+    workers: int | str = "auto",
+    progress: bool = True,
+) -> EvalSummary:
+    """Evaluate ``model`` (params section ``params[model]``) on ``splits`` of ``setting``; write ``out_dir``."""
+    if model not in params:
+        raise ValueError(f"params.yaml has no section {model!r}")
+    if not splits:
+        raise ValueError(f"splits.json: setting {setting!r} has no splits")
+    if uses_phrase_table(model) and inputs.phrases is None:
+        raise ValueError(f"{model} needs the phrase table (data/processed/phrase_embeddings.npz)")
+    if not uses_phrase_table(model):
+        inputs = Inputs(profiles=inputs.profiles, index=inputs.index, words=inputs.words)
+    out = Path(out_dir)
+    folder = out / CHECKPOINTS
+    folder.mkdir(parents=True, exist_ok=True)
+    model_params = dict(params[model])
+    train_params = dict(params.get("train", {}))
+    threads = int(train_params.get("threads", 1))
+    hashes = inputs.hashes()
+    stems = [checkpoint_stem(s["name"]) for s in splits]
+    if len(set(stems)) != len(stems):
+        raise ValueError(f"splits.json: setting {setting!r} has duplicate split names")
+
+    summary = EvalSummary()
+    tasks = []
+    for i, (split, stem) in enumerate(zip(splits, stems)):
+        seed = split_seed(model_params.get("seed", 0), setting, i)
+        key = split_key(split=split, model=model, model_params=model_params, train_params=train_params,
+                        hashes=hashes, seed=seed)
+        if _reusable(folder, stem, key):
+            summary.reused.append(split["name"])
+            continue
+        summary.fitted.append(split["name"])
+        tasks.append({"split": dict(split), "model": model, "model_params": model_params, "seed": seed,
+                      "key": key, "threads": threads, "precision": train_params.get("precision"), "inputs": inputs, "hashes": hashes,
+                      "checkpoints": str(folder)})
+    keep = {f"{stem}{ext}" for stem in stems for ext in (".json", ".npz")}
+    for stale in folder.iterdir():
+        if stale.name not in keep:
+            stale.unlink()
+    _run_tasks(tasks, workers=workers, threads=threads, desc=f"{setting}/{model}", progress=progress)
+    summary.split_means = write_outputs(setting, model, splits=splits, index_path=inputs.index, out_dir=out)
+    return summary
+
+
+def write_outputs(
+    setting: str, model: str, *, splits: Sequence[Mapping[str, Any]], index_path: Path, out_dir: Path
+) -> pd.DataFrame:
+    """Assemble ``trials.parquet``, ``splits.parquet`` and ``predictions.npz`` from the checkpoints."""
+    index = pd.read_parquet(index_path).set_index("row")
+    trials, impulses = [], []
+    for split in splits:
+        arrays = io.load_npz(out_dir / CHECKPOINTS / f"{checkpoint_stem(split['name'])}.npz")
+        rows = arrays["row"]
+        info = index.loc[rows]
+        trials.append(pd.DataFrame({
+            "split": split["name"], "held_out": split["held_out"], "row": rows,
+            "participant": info["participant"].astype(str).to_numpy(), "trial": info["trial"].to_numpy(),
+            "modifier": info["modifier"].astype(str).to_numpy(), "direction": info["direction"].astype(str).to_numpy(),
+            "pred_modifier": arrays["pred_modifier"], "pred_direction": arrays["pred_direction"],
+            **{m: arrays[m] for m in metrics.METRICS},
+        }))
+        impulses.append(arrays["impulse"])
+    table = pd.concat(trials, ignore_index=True)
+    means = (
+        table.groupby("split", sort=False)[list(metrics.METRICS)].mean()
+        .reset_index().melt(id_vars="split", var_name="metric", value_name="value")
+    )
+    held = {s["name"]: s["held_out"] for s in splits}
+    means.insert(0, "setting", setting)
+    means.insert(2, "held_out", means["split"].map(held))
+    means.insert(3, "model", model)
+    order = {s["name"]: i for i, s in enumerate(splits)}
+    means = means.sort_values(["split", "metric"], key=lambda c: c.map(order) if c.name == "split"
+                              else c.map({m: i for i, m in enumerate(metrics.METRICS)})).reset_index(drop=True)
+    io.write_parquet(out_dir / "trials.parquet", table)
+    io.write_parquet(out_dir / "splits.parquet", means)
+    io.save_npz(out_dir / "predictions.npz", split=table["split"].to_numpy(dtype=str),
+                row=table["row"].to_numpy(dtype=np.int64), impulse=np.concatenate(impulses).astype(np.float32))
+    return means

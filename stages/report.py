@@ -1,0 +1,30 @@
+"""Stage ``report``: reports/eval/* -> reports/{metrics.json, results.parquet, figures/, examples.csv, README.md}."""
+
+from __future__ import annotations
+
+from forcelang import io, tracking
+from forcelang.report import write_report
+
+
+def main() -> None:
+    params = io.load_params()
+    ev = params["eval"]
+    with tracking.stage_run("report", params, keys=["eval"]) as run:
+        summary = write_report(
+            eval_dir="reports/eval",
+            index_path="data/processed/index.parquet",
+            profiles_path="data/processed/profiles.npz",
+            out_dir="reports",
+            settings=ev["settings"],
+            models=ev["models"],
+        )
+        run.log_metrics({f"{setting}.{model}.{metric}": stats["mean"]
+                         for setting, by_model in summary.items()
+                         for model, by_metric in by_model.items()
+                         for metric, stats in by_metric.items()})
+        run.log_artifacts("reports/figures", artifact_path="figures")
+        run.log_artifact("reports/metrics.json")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Evaluation: outputs of a tiny run, N·s scoring, checkpoint reuse/invalidation, worker-count independence."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from forcelang import io, metrics, vocab
+from forcelang.evaluate import Inputs, evaluate_setting, split_seed
+from forcelang.phrases import PhraseTable, metric_words
+from forcelang.splits import make_splits
+
+TINY = {"hidden": [8], "latent_dim": 4, "dropout": 0.0, "epochs": 2, "lr": 0.001, "noise": 0.05, "k_r": 1.0,
+        "k_z": 1.0, "k_t": 1.0, "contrastive": "infonce", "temperature": 0.1, "margin": 1.0, "lambda": 0.01,
+        "seed": 0}
+
+
+@pytest.fixture
+def data(tmp_path) -> tuple[Inputs, pd.DataFrame]:
+    rng = np.random.default_rng(0)
+    n = 40
+    direction = rng.choice(["left", "up", "forward-left"], size=n)
+    modifier = rng.choice(["", "slightly", "greatly"], size=n)
+    ramp = np.arange(1, 257) / 256
+    finals = np.stack([vocab.direction_vector(d) for d in direction]) * rng.uniform(0.5, 1.5, size=(n, 1))
+    impulse = (finals[:, :, None] * ramp).reshape(n, 768).astype(np.float32)
+    index = pd.DataFrame({
+        "row": np.arange(n), "participant": [f"p{i % 2}" for i in range(n)], "procedure": "phrase_to_force",
+        "trial": np.arange(n) // 2, "phrase": "", "modifier": modifier, "direction": direction,
+        "scale": [2.0 if i % 2 else 10.0 for i in range(n)],
+    })
+    io.save_npz(tmp_path / "profiles.npz", impulse=impulse)
+    io.write_parquet(tmp_path / "index.parquet", index)
+    words = metric_words()
+    table_vectors = rng.normal(size=(len(words), 6)).astype(np.float32)
+    io.save_npz(tmp_path / "words.npz", word=np.array(words), vector=table_vectors, model=np.array("random"))
+    PhraseTable(phrases=vocab.MVV_PHRASES, vectors=rng.normal(size=(235, 6)), model="random").save_npz(
+        tmp_path / "phrases.npz")
+    inputs = Inputs(profiles=tmp_path / "profiles.npz", index=tmp_path / "index.parquet",
+                    words=tmp_path / "words.npz", phrases=tmp_path / "phrases.npz")
+    return inputs, index
+
+
+def the_splits(index, seeds=2):
+    return make_splits(index, settings=["in_distribution", "ood_direction"], seed=0,
+                       in_distribution={"seeds": seeds, "test_fraction": 0.2}, ood_modifier={},
+                       ood_direction={"words": "all"}, loso={})
+
+
+DMLP = {k: TINY[k] for k in ("hidden", "dropout", "epochs", "lr", "noise", "seed")}
+PARAMS = {"SVM_KNN": {"C": 32.0, "gamma": "scale", "k": 1}, "DMLP_B": DMLP, "DAE_S": {**TINY},
+          "train": {"threads": 1}}
+
+
+def run(inputs, index, out, model="SVM_KNN", params=PARAMS, seeds=2, workers=1):
+    return evaluate_setting("in_distribution", model, splits=the_splits(index, seeds)["in_distribution"],
+                            params=params, inputs=inputs, out_dir=out, workers=workers, progress=False)
+
+
+def test_outputs_and_newton_seconds(data, tmp_path):
+    inputs, index = data
+    out = tmp_path / "eval"
+    summary = run(inputs, index, out)
+    assert summary.fitted == ["seed00", "seed01"] and summary.reused == []
+    means = pd.read_parquet(out / "splits.parquet")
+    assert list(means.columns) == ["setting", "split", "held_out", "model", "metric", "value"]
+    assert len(means) == 2 * 5 and set(means["metric"]) == set(metrics.METRICS)
+    trials = pd.read_parquet(out / "trials.parquet")
+    assert len(trials) == 2 * 8
+    assert {"split", "row", "participant", "trial", "modifier", "direction", "pred_modifier",
+            "pred_direction", *metrics.METRICS} <= set(trials.columns)
+    pred = io.load_npz(out / "predictions.npz")
+    assert pred["impulse"].shape == (16, 768) and pred["impulse"].dtype == np.float32
+    assert pred["row"].tolist() == trials["row"].tolist()
+    # FPAcc is in N·s: recompute from the saved predictions and the true impulse times the participant scale
+    true = io.load_npz(inputs.profiles)["impulse"][pred["row"]] * index["scale"].to_numpy()[pred["row"]][:, None]
+    np.testing.assert_allclose(trials["FPAcc"], metrics.fpacc(pred["impulse"], true), rtol=1e-5)
+    got = means[(means.split == "seed00") & (means.metric == "FDAcc")]["value"].item()
+    assert got == pytest.approx(trials[trials.split == "seed00"]["FDAcc"].mean())
+
+
+def test_checkpoints_reused_and_invalidated(data, tmp_path):
+    inputs, index = data
+    out = tmp_path / "eval"
+    run(inputs, index, out)
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "checkpoints").iterdir()}
+    again = run(inputs, index, out)
+    assert again.fitted == [] and again.reused == ["seed00", "seed01"]
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "checkpoints").iterdir()} == before
+    changed = run(inputs, index, out, params={**PARAMS, "SVM_KNN": {**PARAMS["SVM_KNN"], "C": 8.0}})
+    assert changed.fitted == ["seed00", "seed01"]
+    # a split leaving the setting takes its checkpoint with it
+    fewer = run(inputs, index, out, seeds=1, params={**PARAMS, "SVM_KNN": {**PARAMS["SVM_KNN"], "C": 8.0}})
+    assert fewer.reused == ["seed00"]
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["seed00.json", "seed00.npz"]
+    # a changed input file invalidates too
+    index2 = index.assign(scale=index["scale"] * 2)
+    io.write_parquet(inputs.index, index2)
+    assert run(inputs, index2, out, seeds=1).fitted == ["seed00"]
+
+
+def test_results_do_not_depend_on_workers(data, tmp_path):
+    inputs, index = data
+    one = run(inputs, index, tmp_path / "one", model="DMLP_B", workers=1)
+    two = run(inputs, index, tmp_path / "two", model="DMLP_B", workers=2)
+    pd.testing.assert_frame_equal(one.split_means, two.split_means)
+    np.testing.assert_array_equal(io.load_npz(tmp_path / "one" / "predictions.npz")["impulse"],
+                                  io.load_npz(tmp_path / "two" / "predictions.npz")["impulse"])
+
+
+def test_sbert_model_needs_and_uses_the_phrase_table(data, tmp_path):
+    inputs, index = data
+    summary = run(inputs, index, tmp_path / "s", model="DAE_S")
+    assert len(summary.split_means) == 10
+    with pytest.raises(ValueError, match="phrase table"):
+        run(Inputs(profiles=inputs.profiles, index=inputs.index, words=inputs.words), index, tmp_path / "x",
+            model="DAE_S")
+
+
+def test_split_seed_is_deterministic_and_distinct():
+    assert split_seed(0, "in_distribution", 3) == split_seed(0, "in_distribution", 3)
+    assert len({split_seed(0, s, i) for s in ("a", "b") for i in range(10)}) == 20

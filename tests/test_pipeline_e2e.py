@@ -1,0 +1,103 @@
+"""End to end: ``dvc repro`` of the real pipeline on a tiny simulated study, then a DAE_S param change that reruns
+exactly the DAE_S evaluations, train@DAE_S and the report."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from forcelang.metrics import METRICS
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_S"]
+SETTINGS = ["in_distribution", "ood_modifier", "ood_direction", "loso"]
+
+pytestmark = pytest.mark.slow
+
+
+def sh(*args: str, cwd: Path) -> str:
+    done = subprocess.run([str(VENV_BIN / args[0]), *args[1:]], cwd=cwd, capture_output=True, text=True,
+                          env={"PATH": f"{VENV_BIN}:/usr/bin:/bin", "HOME": str(cwd), "FORCELANG_QUIET": "1"})
+    assert done.returncode == 0, f"{' '.join(args)} failed:\n{done.stdout[-4000:]}\n{done.stderr[-4000:]}"
+    return done.stdout
+
+
+def stages_run(output: str) -> set[str]:
+    return set(re.findall(r"Running stage '([^']+)'", output))
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory) -> Path:
+    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    scripts = {re.search(r"-m stages\.(\w+)", stage["cmd"]).group(1) for stage in stages.values()}
+    missing = sorted(s for s in scripts if not (REPO / "stages" / f"{s}.py").exists())
+    if missing:
+        pytest.skip(f"stage scripts not written yet: {missing}")
+    from forcelang.simulate import simulate_study
+
+    root = tmp_path_factory.mktemp("pipeline")
+    for name in ("dvc.yaml", "params.yaml"):
+        shutil.copy(REPO / name, root / name)
+    for folder in ("stages", "forcelang"):
+        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    (root / ".dvc").mkdir()
+    shutil.copy(REPO / ".dvc" / "config", root / ".dvc" / "config")
+    simulate_study(root / "data" / "raw", participants=3, seed=0)
+    trials = pd.concat(pd.read_csv(p / "trials.csv", keep_default_na=False) for p in (root / "data" / "raw").iterdir())
+    trials = trials[trials.procedure == "phrase_to_force"]
+
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    for model in MODELS[1:]:
+        params[model]["epochs"] = 3
+    params["eval"].update(settings=SETTINGS, workers=1)
+    params["eval"]["in_distribution"]["seeds"] = 2
+    params["eval"]["ood_modifier"]["words"] = sorted(set(trials.modifier) - {""})[:2]
+    params["eval"]["ood_direction"]["words"] = sorted(set(trials.direction) - {""})[:2]
+    params["tracking"]["enabled"] = False
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    subprocess.run(["git", "init", "-q"], cwd=root, check=True)
+    (root / "repro.log").write_text(sh("dvc", "repro", cwd=root))
+    return root
+
+
+def test_repro_writes_every_output(project):
+    reports = project / "reports"
+    summary = json.loads((reports / "metrics.json").read_text())
+    assert list(summary) == SETTINGS
+    assert all(list(summary[s]) == MODELS and list(summary[s]["DAE_S"]) == list(METRICS) for s in SETTINGS)
+    results = pd.read_parquet(reports / "results.parquet")
+    assert results.groupby("setting")["split"].nunique().to_dict() == {
+        "in_distribution": 2, "ood_modifier": 2, "ood_direction": 2, "loso": 3}
+    for s in SETTINGS:
+        assert (reports / "figures" / f"{s}.png").exists()
+        assert (reports / "figures" / f"examples_{s}.png").exists()
+        for model in MODELS:
+            assert (reports / "eval" / s / model / "trials.parquet").exists()
+    assert (reports / "figures" / "ood_direction_FDAcc.png").exists()
+    assert (reports / "figures" / "loso_PhraseSim.png").exists()
+    assert (reports / "README.md").exists() and (reports / "examples.csv").exists()
+    for model in MODELS:
+        assert (project / "models" / model / "config.json").exists()
+    shown = json.loads(sh("dvc", "metrics", "show", "--json", cwd=project))
+    assert "reports/metrics.json" in json.dumps(shown)
+    sh("dvc", "plots", "show", "-o", "plots_html", cwd=project)
+    assert (project / "plots_html" / "index.html").exists()
+
+
+def test_dae_s_change_reruns_only_dae_s(project):
+    params = yaml.safe_load((project / "params.yaml").read_text())
+    params["DAE_S"]["lr"] = 0.002
+    (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    changed = set(json.loads(sh("dvc", "status", "--json", cwd=project)))
+    dae_s = {f"evaluate_s@{s}-DAE_S" for s in SETTINGS} | {"train@DAE_S"}
+    assert changed == dae_s
+    assert stages_run(sh("dvc", "repro", cwd=project)) == dae_s | {"report"}

@@ -1,0 +1,101 @@
+"""Report from a small hand-made eval dir: every file, the metrics.json structure and its intervals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from forcelang import io
+from forcelang.metrics import METRICS
+from forcelang.report import force_curves, leaders, row_zscores, write_report
+
+MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_S"]
+SETTINGS = {"in_distribution": [("seed00", None), ("seed01", None), ("seed02", None)],
+            "ood_modifier": [("slightly", "slightly"), ("greatly", "greatly")],
+            "loso": [("p0", "p0"), ("p1", "p1")]}
+
+
+@pytest.fixture
+def reports(tmp_path):
+    n = 6
+    t = np.linspace(4 / 256, 4.0, 256)
+    impulse = np.tile(np.arange(1, 257) / 256, 3)[None, :] * np.arange(1, n + 1)[:, None]
+    io.save_npz(tmp_path / "profiles.npz", impulse=impulse.astype(np.float32), t=t)
+    index = pd.DataFrame({"row": np.arange(n), "participant": ["p0", "p1"] * 3, "procedure": "phrase_to_force",
+                          "trial": np.arange(n), "phrase": "", "modifier": ["slightly", "greatly", ""] * 2,
+                          "direction": ["left", "up", "left-up"] * 2, "scale": 2.0})
+    io.write_parquet(tmp_path / "index.parquet", index)
+    for setting, splits in SETTINGS.items():
+        for k, model in enumerate(MODELS):
+            out = tmp_path / "eval" / setting / model
+            means, trials = [], []
+            for s, (name, held) in enumerate(splits):
+                for j, metric in enumerate(METRICS):
+                    means.append({"setting": setting, "split": name, "held_out": held, "model": model,
+                                  "metric": metric, "value": 0.1 * k + 0.01 * s + j})
+                for row in (s, s + 3):
+                    trials.append({"split": name, "held_out": held, "row": row, "participant": index.participant[row],
+                                   "trial": row, "modifier": index.modifier[row], "direction": index.direction[row],
+                                   "pred_modifier": "", "pred_direction": "up", **{m: 0.5 for m in METRICS}})
+            io.write_parquet(out / "splits.parquet", pd.DataFrame(means))
+            tr = pd.DataFrame(trials)
+            io.write_parquet(out / "trials.parquet", tr)
+            io.save_npz(out / "predictions.npz", split=tr["split"].to_numpy(dtype=str), row=tr["row"].to_numpy(),
+                        impulse=(impulse[tr["row"]] * 2 * (1 + 0.1 * k)).astype(np.float32))
+    write_report(eval_dir=tmp_path / "eval", index_path=tmp_path / "index.parquet",
+                 profiles_path=tmp_path / "profiles.npz", out_dir=tmp_path / "reports", settings=list(SETTINGS),
+                 models=MODELS)
+    return tmp_path / "reports"
+
+
+def test_every_file_and_structure(reports):
+    summary = io.read_json(reports / "metrics.json")
+    assert list(summary) == list(SETTINGS)
+    for setting in SETTINGS:
+        assert list(summary[setting]) == MODELS
+        for model in MODELS:
+            assert list(summary[setting][model]) == list(METRICS)
+            for stats_ in summary[setting][model].values():
+                assert set(stats_) == {"mean", "ci95"} and len(stats_["ci95"]) == 2
+    results = pd.read_parquet(reports / "results.parquet")
+    assert list(results.columns) == ["setting", "split", "held_out", "model", "metric", "value"]
+    assert len(results) == (3 + 2 + 2) * 5 * 5
+    figs = {p.name for p in (reports / "figures").iterdir()}
+    assert {"in_distribution.png", "ood_modifier.png", "loso.png", "examples_in_distribution.png"} <= figs
+    assert {f"ood_modifier_{m}.png" for m in METRICS} | {f"loso_{m}.png" for m in METRICS} <= figs
+    assert not any(n.startswith("in_distribution_") for n in figs)
+    readme = (reports / "README.md").read_text()
+    assert "](figures/in_distribution.png)" in readme and "**" in readme
+    ex = pd.read_csv(reports / "examples.csv", keep_default_na=False)
+    assert set(ex["model"]) == set(MODELS) and (ex["predicted_phrase"] == "Move up.").all()
+
+
+def test_ci_is_student_t_over_splits(reports):
+    summary = io.read_json(reports / "metrics.json")
+    values = np.array([0.2 + 0.01 * s + 1 for s in range(3)])  # DMLP_S (k=2), FDAcc (j=1), seeds 0..2
+    half = stats.t.ppf(0.975, 2) * values.std(ddof=1) / np.sqrt(3)
+    got = summary["in_distribution"]["DMLP_S"]["FDAcc"]
+    assert got["mean"] == pytest.approx(values.mean())
+    assert got["ci95"] == pytest.approx([values.mean() - half, values.mean() + half])
+
+
+def test_leaders_and_zscores():
+    summary = {"s": {"A": {m: {"mean": 1.0, "ci95": [0.9, 1.1]} for m in METRICS},
+                     "B": {m: {"mean": 2.0, "ci95": [1.5, 2.5]} for m in METRICS},
+                     "C": {m: {"mean": 1.9, "ci95": [1.8, 2.0]} for m in METRICS}}}
+    lead = leaders(summary).set_index("metric")
+    assert lead.loc["FPAcc", "best"] == "A" and lead.loc["FPAcc", "clear"]
+    assert lead.loc["FDAcc", "best"] == "B" and lead.loc["FDAcc", "runner_up"] == "C"
+    assert not lead.loc["FDAcc", "clear"]
+    z = row_zscores(pd.DataFrame({"A": [1.0, 1.0, 5.0], "B": [3.0, 1.0, 5.0]}, index=["FPAcc", "FDAcc", "ModSim"]))
+    assert z.loc["FPAcc"].tolist() == [1.0, -1.0] and z.loc["FDAcc"].tolist() == [0.0, 0.0]
+
+
+def test_force_is_the_derivative_of_the_impulse():
+    dt = 4 / 256
+    force = np.zeros((3, 256))
+    force[1, 10:50] = 3.0
+    impulse = np.cumsum(force * dt, axis=1).reshape(-1)
+    np.testing.assert_allclose(force_curves(impulse, dt), force, atol=1e-12)
