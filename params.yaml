@@ -50,7 +50,7 @@ DAE_B:
   k_r: 1.0
   k_z: 1.0
   k_t: 1.0
-  contrastive: infonce           # infonce (authors' code) | margin (paper's formula)
+  contrastive: infonce           # infonce (authors' code) | margin (paper's formula); infonce: the margin form as written collapses on a held-out check
   temperature: 0.1               # infonce
   margin: 1.0                    # margin form: m
   lambda: 0.01                   # margin form: negative-pair weight
@@ -95,7 +95,7 @@ eval:
     participants: all
 
 translate:
-  sigma: 0.5                     # open-vocabulary threshold on SBERT cosine similarity (SPEC §4)
+  sigma: 0.45                    # open-vocabulary threshold on SBERT cosine (SPEC §4): commands score >= 0.49, chatter <= 0.38 (MiniLM)
   smooth: 9                      # moving-average window (steps) for force = d(impulse)/dt
 
 tracking:                        # store: MLFLOW_TRACKING_URI, else sqlite <repo>/mlflow.db (UI: make mlflow-ui)

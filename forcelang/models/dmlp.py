@@ -1,0 +1,99 @@
+"""DMLP_B and DMLP_S (SPEC §5): two independent MLPs, one per translation direction, with no shared latent.
+
+Networks (``hidden = [512, 128]``, ReLU between layers, none on the output)::
+
+    force -> phrase: 768 -> 512 -> 128 -> P        phrase -> force: P -> 512 -> 128 -> 768
+
+``P`` = 62 (binary; outputs are per-slot logits, loss softmax cross-entropy per slot) or the SBERT dimension (loss
+MSE). The force -> phrase net sees force inputs multiplied by ``U(1 - noise, 1 + noise)`` each epoch; the
+phrase -> force net is scored by MSE against the clean profile. ``dropout`` (0 in the paper's setting) would act
+after each hidden ReLU. Both nets train in one loop on the sum of their losses, which is the same as training them
+apart: they share no parameter and Adam's update is per parameter.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from forcelang.models import base, losses, training
+from forcelang.models.nets import MLP, TorchTranslator
+from forcelang.vocab import Phrase
+
+
+class _DMLP(TorchTranslator):
+    DEFAULTS = {
+        "hidden": [512, 128],
+        "dropout": 0.0,
+        "epochs": 1024,
+        "lr": 1e-3,
+        "noise": 0.05,
+        "seed": 0,
+        "precision": "fp32",
+    }
+
+    def _build(self, phrase_dim: int) -> torch.nn.Module:
+        hidden = [int(h) for h in self.params["hidden"]]
+        return torch.nn.ModuleDict(
+            {
+                "force_to_phrase": MLP([base.FORCE_DIM, *hidden, phrase_dim]),
+                "phrase_to_force": MLP([phrase_dim, *hidden, base.FORCE_DIM]),
+            }
+        )
+
+    def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "_DMLP":
+        impulse, phrases = base.check_pairs(impulse, phrases)
+        p = self.params
+        codec = self._codec()
+        x_f = torch.from_numpy(impulse)
+        x_p = codec.encode(phrases)
+        t_p = codec.targets(phrases)
+        n = len(impulse)
+
+        gen = training.generator(p["seed"])
+        nets = self._build(codec.dim)
+        for net in nets.values():
+            net.reset(gen)
+        f2p, p2f = nets["force_to_phrase"], nets["phrase_to_force"]
+        noise = training.Noise(x_f.shape, float(p["noise"]), gen)
+        drop_f = training.DropoutMasks([(n, h) for h in f2p.hidden_sizes], float(p["dropout"]), gen)
+        drop_p = training.DropoutMasks([(n, h) for h in p2f.hidden_sizes], float(p["dropout"]), gen)
+
+        def epoch_loss() -> torch.Tensor:
+            phrase_out = f2p(noise(x_f), drop_f.draw()).float()
+            force_out = p2f(x_p, drop_p.draw()).float()
+            return codec.error(phrase_out, t_p) + losses.mse(force_out, x_f)
+
+        self.loss_ = training.train(
+            nets, epoch_loss, epochs=int(p["epochs"]), lr=float(p["lr"]), precision=p["precision"],
+            progress=progress, desc=self.name,
+        )
+        self.nets_ = nets
+        self.phrase_dim_ = codec.dim
+        self.n_train_ = n
+        return self
+
+    def force_to_phrase(self, impulse: np.ndarray) -> list[Phrase]:
+        self._check_fitted()
+        x = torch.from_numpy(base.check_impulse(impulse))
+        return self._codec().decode(self._predict(self.nets_["force_to_phrase"], x))
+
+    def phrase_to_force(self, phrases: Sequence[Phrase]) -> np.ndarray:
+        self._check_fitted()
+        return self._predict(self.nets_["phrase_to_force"], self._codec().encode(phrases))
+
+
+class DMLP_B(_DMLP):
+    """Direct MLPs on the 62-d binary phrase vector."""
+
+    name = "DMLP_B"
+    phrase_encoding = "binary"
+
+
+class DMLP_S(_DMLP):
+    """Direct MLPs on SBERT phrase vectors (dimension from the PhraseTable)."""
+
+    name = "DMLP_S"
+    phrase_encoding = "sbert"

@@ -1,0 +1,237 @@
+"""Building blocks of the four neural translators: the ReLU MLP, the two phrase codecs, and the torch model base.
+
+Where it sits: ``dmlp.py`` and ``dae.py`` assemble their networks from :class:`MLP`, encode/decode phrases through a
+:class:`PhraseCodec` (binary one-hot for ``*_B``, SBERT vectors from a ``PhraseTable`` for ``*_S``), and inherit
+params handling, ``save`` and ``load`` from :class:`TorchTranslator`. Saved state is plain files: ``weights.safetensors``
+(the torch state dict), ``config.json``, and for ``*_S`` the phrase table as ``phrase_table.npz`` so a loaded model
+decodes without SBERT.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import os
+from itertools import pairwise
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+from forcelang import phrases as ph
+from forcelang import vocab
+from forcelang.models import base, losses
+from forcelang.vocab import Phrase
+
+WEIGHTS_FILE = "weights.safetensors"
+
+
+class MLP(torch.nn.Module):
+    """Linear layers ``sizes[0] -> ... -> sizes[-1]`` with ReLU after every layer but the last.
+
+    ``masks`` (one per hidden layer, shapes ``(n, sizes[i + 1])``) multiply the hidden activations after their
+    ReLU: that is where dropout acts.
+    """
+
+    def __init__(self, sizes: Sequence[int]) -> None:
+        super().__init__()
+        self.sizes = tuple(int(s) for s in sizes)
+        # skip_init: the weights are drawn by reset() from the fit's own generator, not the global RNG.
+        self.layers = torch.nn.ModuleList(
+            torch.nn.utils.skip_init(torch.nn.Linear, a, b) for a, b in pairwise(self.sizes)
+        )
+
+    def reset(self, gen: torch.Generator) -> None:
+        """nn.Linear's default distribution, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases."""
+        with torch.no_grad():
+            for layer in self.layers:
+                bound = 1.0 / math.sqrt(layer.in_features)
+                layer.weight.uniform_(-bound, bound, generator=gen)
+                layer.bias.uniform_(-bound, bound, generator=gen)
+
+    @property
+    def hidden_sizes(self) -> tuple[int, ...]:
+        return self.sizes[1:-1]
+
+    def forward(self, x: torch.Tensor, masks: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            x = F.linear(x, layer.weight, layer.bias)
+            if i < last:
+                x = F.relu(x)
+                if masks is not None:
+                    x = x * masks[i]
+        return x
+
+
+def parameter_count(sizes: Sequence[int]) -> int:
+    """Weights + biases of an :class:`MLP` with these layer sizes."""
+    return sum(a * b + b for a, b in pairwise(sizes))
+
+
+# ---------------------------------------------------------------- phrase codecs
+class PhraseCodec(abc.ABC):
+    """How a model sees phrases: input vectors, training targets, the error between them, and decoding."""
+
+    dim: int
+
+    @abc.abstractmethod
+    def encode(self, phrases: Sequence[Phrase]) -> torch.Tensor:
+        """float32 (n, dim) network inputs."""
+
+    @abc.abstractmethod
+    def targets(self, phrases: Sequence[Phrase]) -> torch.Tensor:
+        """What :meth:`error` compares a network output with."""
+
+    @abc.abstractmethod
+    def error(self, output: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """The phrase error of SPEC §5 (cross-entropy per slot or MSE)."""
+
+    @abc.abstractmethod
+    def decode(self, output: np.ndarray) -> list[Phrase]:
+        """Phrases from (n, dim) network outputs."""
+
+
+class BinaryCodec(PhraseCodec):
+    """62-d one-hot phrase vector; outputs are per-slot logits scored by softmax cross-entropy."""
+
+    dim = ph.BINARY_DIM
+
+    def encode(self, phrases: Sequence[Phrase]) -> torch.Tensor:
+        return torch.from_numpy(ph.binary_encode(phrases))
+
+    def targets(self, phrases: Sequence[Phrase]) -> torch.Tensor:
+        mods, dirs = ph.slot_targets(phrases)
+        return torch.from_numpy(np.stack([mods, dirs], axis=1))
+
+    def error(self, output: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        return losses.slot_cross_entropy(output, targets)
+
+    def decode(self, output: np.ndarray) -> list[Phrase]:
+        return ph.binary_decode(output)
+
+
+class SbertCodec(PhraseCodec):
+    """SBERT vectors of the phrases' MVV renderings; outputs are scored by MSE and decoded to the nearest MVV phrase.
+
+    A phrase outside the MVV (e.g. a modifier with no direction) uses its rendering's row when the table holds one.
+    """
+
+    def __init__(self, table: ph.PhraseTable) -> None:
+        self.table = table
+        self.dim = table.dim
+
+    def encode(self, phrases: Sequence[Phrase]) -> torch.Tensor:
+        phrases = [tuple(p) for p in phrases]
+        mvv = set(vocab.MVV_PHRASES)
+        inside = [i for i, p in enumerate(phrases) if p in mvv]
+        outside = [i for i, p in enumerate(phrases) if p not in mvv]
+        out = np.empty((len(phrases), self.dim), dtype=np.float32)
+        if inside:
+            out[inside] = self.table.vectors_for([phrases[i] for i in inside])
+        if outside:
+            out[outside] = self.table.vectors_for_texts([vocab.phrase_text(*phrases[i]) for i in outside])
+        return torch.from_numpy(out)
+
+    def targets(self, phrases: Sequence[Phrase]) -> torch.Tensor:
+        return self.encode(phrases)
+
+    def error(self, output: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        return losses.mse(output, targets)
+
+    def decode(self, output: np.ndarray) -> list[Phrase]:
+        return self.table.nearest(output)
+
+
+# ---------------------------------------------------------------- torch translator base
+class TorchTranslator(base.Translator):
+    """Params, codec, save and load shared by DMLP and DAE; subclasses build ``nets_`` and define the loss."""
+
+    #: params.yaml keys of this model and their defaults (SPEC §5); ``lambda`` is spelled ``lambda_`` in Python.
+    DEFAULTS: ClassVar[Mapping[str, Any]]
+
+    def __init__(self, *, phrase_table: ph.PhraseTable | None = None, **params: Any) -> None:
+        unknown = sorted(set(params) - set(self.DEFAULTS))
+        if unknown:
+            raise TypeError(f"{self.name}: unknown params {unknown}; expected some of {sorted(self.DEFAULTS)}")
+        self.params = {**self.DEFAULTS, **params}
+        self.phrase_table = phrase_table
+        if self.phrase_encoding == "sbert" and phrase_table is None:
+            raise ValueError(
+                f"{self.name} needs a PhraseTable (data/processed/phrase_embeddings.npz from the embed stage)"
+            )
+
+    @classmethod
+    def from_params(
+        cls, params: Mapping[str, Any], *, phrase_table: ph.PhraseTable | None = None
+    ) -> "TorchTranslator":
+        """Build from a ``params.yaml`` section (keys as in the YAML, ``lambda`` included)."""
+        kwargs = {("lambda_" if k == "lambda" else k): v for k, v in params.items()}
+        return cls(phrase_table=phrase_table, **kwargs)
+
+    # ---- pieces subclasses use
+    def _codec(self) -> PhraseCodec:
+        return SbertCodec(self.phrase_table) if self.phrase_encoding == "sbert" else BinaryCodec()
+
+    @abc.abstractmethod
+    def _build(self, phrase_dim: int) -> torch.nn.Module:
+        """The untrained networks (a ModuleDict) for this phrase dimension."""
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "nets_"):
+            raise RuntimeError(f"{self.name} is not fitted: call fit() or load() first")
+
+    def _predict(self, net: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> np.ndarray:
+        with torch.inference_mode():
+            return net(x).numpy()
+
+    # ---- interface
+    @property
+    def config(self) -> dict[str, Any]:
+        params = {("lambda" if k == "lambda_" else k): v for k, v in self.params.items()}
+        config: dict[str, Any] = {
+            "name": self.name,
+            "phrase_encoding": self.phrase_encoding,
+            "params": {k: list(v) if isinstance(v, tuple) else v for k, v in params.items()},
+            "versions": base.library_versions(),
+        }
+        if hasattr(self, "nets_"):
+            config["dims"] = {"force": base.FORCE_DIM, "phrase": self.phrase_dim_}
+            config["n_train"] = self.n_train_
+            config["final_loss"] = self.loss_
+        if self.phrase_table is not None:
+            config["phrase_model"] = self.phrase_table.model
+        return config
+
+    def save(self, path: str | os.PathLike) -> None:
+        self._check_fitted()
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().contiguous() for k, v in self.nets_.state_dict().items()}
+        save_file(state, str(path / WEIGHTS_FILE), metadata={"name": self.name})
+        if self.phrase_table is not None:
+            self.phrase_table.save_npz(path / base.PHRASE_TABLE_FILE)
+        base.write_config(path, self.config)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TorchTranslator":
+        path = Path(path)
+        config = base.read_config(path, expect=cls.name)
+        table = None
+        if cls.phrase_encoding == "sbert":
+            table_file = path / base.PHRASE_TABLE_FILE
+            if not table_file.is_file():
+                raise FileNotFoundError(f"{table_file}: missing (an {cls.name} folder keeps its phrase table)")
+            table = ph.PhraseTable.from_npz(table_file)
+        model = cls.from_params(config["params"], phrase_table=table)
+        nets = model._build(int(config["dims"]["phrase"]))
+        nets.load_state_dict(load_file(str(path / WEIGHTS_FILE)))
+        nets.eval()
+        model.nets_ = nets
+        model.phrase_dim_ = int(config["dims"]["phrase"])
+        model.n_train_ = int(config["n_train"])
+        model.loss_ = float(config["final_loss"])
+        return model
