@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import skops.io
 from sklearn.svm import SVC
 
 from forcelang import io, vocab
@@ -152,6 +151,8 @@ class SvmKnn(Translator):
             "phrase_codes": self.phrase_codes_,
             "phrase_final": self.phrase_final_,
         }
+        import skops.io  # 2.5 s to import: only where a model file is written or read
+
         with io.atomic_path(folder / _WEIGHTS) as tmp:
             skops.io.dump(state, tmp)
         write_config(folder, self.config)
@@ -161,6 +162,8 @@ class SvmKnn(Translator):
         folder = Path(path)
         config = read_config(folder, expect=cls.name)
         weights = folder / _WEIGHTS
+        import skops.io
+
         untrusted = skops.io.get_untrusted_types(file=weights)
         refused = sorted(set(untrusted) - _TRUSTED_TYPES)
         if refused:
