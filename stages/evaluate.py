@@ -34,11 +34,25 @@ def main(argv: list[str] | None = None) -> None:
             args.setting, args.model, splits=splits[args.setting], params=params, inputs=inputs,
             out_dir=f"reports/eval/{args.setting}/{args.model}", workers=params["eval"].get("workers", "auto"),
         )
-        means = summary.split_means.groupby("metric")["value"].mean()
-        run.log_metrics({str(m): float(v) for m, v in means.items()})
+        log_setting(run, args.setting, args.model, summary.split_means, [s["name"] for s in splits[args.setting]])
         run.set_tags({"setting": args.setting, "model": args.model, "splits_fitted": str(len(summary.fitted)),
                       "splits_reused": str(len(summary.reused))})
 
+
+def log_setting(run: tracking.StageRun, setting: str, model: str, split_means, order: list[str]) -> None:
+    """One nested run per (setting, model): per-split metrics as steps (in split order), means as summaries.
+
+    The per-split series use the bare metric names (``PhraseSim`` at step i); the summaries the SPEC names
+    (``in_distribution.DAE_B.PhraseSim``), which the stage and pipeline runs carry too.
+    """
+    step = {name: i for i, name in enumerate(order)}
+    wide = split_means.pivot(index="split", columns="metric", values="value")
+    summary = {f"{setting}.{model}.{metric}": float(v) for metric, v in wide.mean().items()}
+    with run.nested(f"{setting}/{model}", params={"setting": setting, "model": model}) as child:
+        for split, row in sorted(wide.iterrows(), key=lambda item: step.get(item[0], len(step))):
+            child.log_metrics({str(m): float(v) for m, v in row.items()}, step=step.get(split, len(step)))
+        child.log_metrics(summary)
+    run.log_metrics(summary)
 
 if __name__ == "__main__":
     main()

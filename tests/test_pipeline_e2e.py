@@ -24,9 +24,10 @@ SETTINGS = ["in_distribution", "ood_modifier", "ood_direction", "loso"]
 pytestmark = pytest.mark.slow
 
 
-def sh(*args: str, cwd: Path) -> str:
+def sh(*args: str, cwd: Path, env: dict[str, str] | None = None) -> str:
     done = subprocess.run([str(VENV_BIN / args[0]), *args[1:]], cwd=cwd, capture_output=True, text=True,
-                          env={"PATH": f"{VENV_BIN}:/usr/bin:/bin", "HOME": str(cwd), "FORCELANG_QUIET": "1"})
+                          env={"PATH": f"{VENV_BIN}:/usr/bin:/bin", "HOME": str(cwd), "FORCELANG_QUIET": "1",
+                               **(env or {})})
     assert done.returncode == 0, f"{' '.join(args)} failed:\n{done.stdout[-4000:]}\n{done.stderr[-4000:]}"
     return done.stdout
 
@@ -93,11 +94,43 @@ def test_repro_writes_every_output(project):
     assert (project / "plots_html" / "index.html").exists()
 
 
-def test_dae_s_change_reruns_only_dae_s(project):
+def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
+    """Tracking is switched on for this second repro only (``tracking.*`` is no stage's param), into a temporary
+    SQLite store: the pipeline run holds one run per executed stage, evaluation stages a nested run per
+    (setting, model) with per-split steps and SPEC-named summaries, train and report their artifacts."""
     params = yaml.safe_load((project / "params.yaml").read_text())
     params["DAE_S"]["lr"] = 0.002
+    params["tracking"]["enabled"] = True
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     changed = set(json.loads(sh("dvc", "status", "--json", cwd=project)))
     dae_s = {f"evaluate_s@{s}-DAE_S" for s in SETTINGS} | {"train@DAE_S"}
     assert changed == dae_s
-    assert stages_run(sh("dvc", "repro", cwd=project)) == dae_s | {"report"}
+    uri = f"sqlite:///{project / 'mlflow.db'}"
+    assert stages_run(sh("dvc", "repro", cwd=project, env={"MLFLOW_TRACKING_URI": uri})) == dae_s | {"report"}
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("forcelang")
+    runs = client.search_runs([experiment.experiment_id], max_results=100)
+    kinds = {r.info.run_id: r.data.tags.get("forcelang.kind") for r in runs}
+    pipelines = [r for r in runs if kinds[r.info.run_id] == "pipeline"]
+    assert len(pipelines) == 1
+    pipeline = pipelines[0]
+    stage_runs = {r.info.run_name: r for r in runs if kinds[r.info.run_id] == "stage"}
+    assert set(stage_runs) == dae_s | {"report"}
+    assert all(r.data.tags["mlflow.parentRunId"] == pipeline.info.run_id for r in stage_runs.values())
+    assert stage_runs["train@DAE_S"].data.params["DAE_S.lr"] == "0.002"
+    assert pipeline.data.metrics["in_distribution.DAE_S.PhraseSim"] == pytest.approx(
+        json.loads((project / "reports" / "metrics.json").read_text())["in_distribution"]["DAE_S"]["PhraseSim"]["mean"])
+
+    nested = {r.info.run_name: r for r in runs if kinds[r.info.run_id] == "nested"}
+    child = nested["in_distribution/DAE_S"]
+    assert child.data.tags["mlflow.parentRunId"] == stage_runs["evaluate_s@in_distribution-DAE_S"].info.run_id
+    history = client.get_metric_history(child.info.run_id, "PhraseSim")
+    assert sorted(m.step for m in history) == [0, 1]  # one step per in-distribution split
+    assert "in_distribution.DAE_S.FPAcc" in child.data.metrics
+
+    artifacts = {a.path for a in client.list_artifacts(stage_runs["report"].info.run_id)}
+    assert {"figures", "metrics.json"} <= artifacts
+    assert client.list_artifacts(stage_runs["train@DAE_S"].info.run_id, "models/DAE_S")
