@@ -79,22 +79,13 @@ class _DAE(TorchTranslator):
         )
 
     def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "_DAE":
-        impulse, phrases = base.check_pairs(impulse, phrases)
         p = self.params
-        codec = self._codec()
-        x_f = torch.from_numpy(impulse)
-        x_p = codec.encode(phrases)
-        t_p = codec.targets(phrases)
-        n = len(impulse)
-
-        gen = training.generator(p["seed"])
-        nets = self._build(codec.dim)
-        for net in nets.values():
-            net.reset(gen)
-        e_f, d_f, e_p, d_p = (nets[k] for k in ("force_encoder", "force_decoder", "phrase_encoder", "phrase_decoder"))
-        noise = training.Noise(x_f.shape, float(p["noise"]), gen)
-        drop_f = training.DropoutMasks([(n, h) for h in e_f.hidden_sizes], float(p["dropout"]), gen)
-        drop_p = training.DropoutMasks([(n, h) for h in e_p.hidden_sizes], float(p["dropout"]), gen)
+        fit = self._fit_inputs(impulse, phrases)
+        x_f, x_p, t_p, codec, n = fit.x_f, fit.x_p, fit.t_p, fit.codec, len(fit.x_f)
+        e_f, d_f, e_p, d_p = (fit.nets[k] for k in ("force_encoder", "force_decoder", "phrase_encoder", "phrase_decoder"))
+        noise = training.Noise(x_f.shape, float(p["noise"]), fit.gen)
+        drop_f = training.DropoutMasks([(n, h) for h in e_f.hidden_sizes], float(p["dropout"]), fit.gen)
+        drop_p = training.DropoutMasks([(n, h) for h in e_p.hidden_sizes], float(p["dropout"]), fit.gen)
         k_r, k_z, k_t = float(p["k_r"]), float(p["k_z"]), float(p["k_t"])
 
         # Each decoder runs once on the stacked batch [z_f; z_p] (resp. [z_p; z_f]): rows :n reconstruct, rows n:
@@ -117,13 +108,7 @@ class _DAE(TorchTranslator):
             l_trans = losses.mse(trans_f, x_f) + codec.error(trans_p, t_p)
             return k_r * l_rec + k_t * l_trans + l_con
 
-        self.loss_ = training.train(
-            nets, epoch_loss, epochs=int(p["epochs"]), lr=float(p["lr"]), precision=p["precision"],
-            progress=progress, desc=self.name,
-        )
-        self.nets_ = nets
-        self.phrase_dim_ = codec.dim
-        self.n_train_ = n
+        self._train(fit, epoch_loss, progress=progress)
         return self
 
     def force_to_phrase(self, impulse: np.ndarray) -> list[Phrase]:

@@ -44,35 +44,20 @@ class _DMLP(TorchTranslator):
         )
 
     def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "_DMLP":
-        impulse, phrases = base.check_pairs(impulse, phrases)
         p = self.params
-        codec = self._codec()
-        x_f = torch.from_numpy(impulse)
-        x_p = codec.encode(phrases)
-        t_p = codec.targets(phrases)
-        n = len(impulse)
-
-        gen = training.generator(p["seed"])
-        nets = self._build(codec.dim)
-        for net in nets.values():
-            net.reset(gen)
-        f2p, p2f = nets["force_to_phrase"], nets["phrase_to_force"]
-        noise = training.Noise(x_f.shape, float(p["noise"]), gen)
-        drop_f = training.DropoutMasks([(n, h) for h in f2p.hidden_sizes], float(p["dropout"]), gen)
-        drop_p = training.DropoutMasks([(n, h) for h in p2f.hidden_sizes], float(p["dropout"]), gen)
+        fit = self._fit_inputs(impulse, phrases)
+        x_f, x_p, t_p, codec, n = fit.x_f, fit.x_p, fit.t_p, fit.codec, len(fit.x_f)
+        f2p, p2f = fit.nets["force_to_phrase"], fit.nets["phrase_to_force"]
+        noise = training.Noise(x_f.shape, float(p["noise"]), fit.gen)
+        drop_f = training.DropoutMasks([(n, h) for h in f2p.hidden_sizes], float(p["dropout"]), fit.gen)
+        drop_p = training.DropoutMasks([(n, h) for h in p2f.hidden_sizes], float(p["dropout"]), fit.gen)
 
         def epoch_loss() -> torch.Tensor:
             phrase_out = f2p(noise(x_f), drop_f.draw()).float()
             force_out = p2f(x_p, drop_p.draw()).float()
             return codec.error(phrase_out, t_p) + losses.mse(force_out, x_f)
 
-        self.loss_ = training.train(
-            nets, epoch_loss, epochs=int(p["epochs"]), lr=float(p["lr"]), precision=p["precision"],
-            progress=progress, desc=self.name,
-        )
-        self.nets_ = nets
-        self.phrase_dim_ = codec.dim
-        self.n_train_ = n
+        self._train(fit, epoch_loss, progress=progress)
         return self
 
     def force_to_phrase(self, impulse: np.ndarray) -> list[Phrase]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import abc
 import math
 import os
+from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Mapping, Sequence
@@ -23,7 +24,7 @@ from safetensors.torch import load_file, save_file
 
 from forcelang import phrases as ph
 from forcelang import vocab
-from forcelang.models import base, losses
+from forcelang.models import base, losses, training
 from forcelang.vocab import Phrase
 
 WEIGHTS_FILE = "weights.safetensors"
@@ -147,6 +148,18 @@ class SbertCodec(PhraseCodec):
 
 
 # ---------------------------------------------------------------- torch translator base
+@dataclass(frozen=True)
+class FitInputs:
+    """What one fit starts from: force inputs ``x_f`` (n, 768), phrase inputs ``x_p`` and targets ``t_p``."""
+
+    x_f: torch.Tensor
+    x_p: torch.Tensor
+    t_p: torch.Tensor
+    codec: "PhraseCodec"
+    gen: torch.Generator
+    nets: torch.nn.ModuleDict
+
+
 class TorchTranslator(base.Translator):
     """Params, codec, save and load shared by DMLP and DAE; subclasses build ``nets_`` and define the loss."""
 
@@ -179,6 +192,28 @@ class TorchTranslator(base.Translator):
     @abc.abstractmethod
     def _build(self, phrase_dim: int) -> torch.nn.Module:
         """The untrained networks (a ModuleDict) for this phrase dimension."""
+
+    def _fit_inputs(self, impulse: np.ndarray, phrases: Sequence[Phrase]) -> "FitInputs":
+        """Checked training pairs as tensors, the phrase codec, the fit's generator and freshly initialised nets."""
+        impulse, phrases = base.check_pairs(impulse, phrases)
+        codec = self._codec()
+        gen = training.generator(self.params["seed"])
+        nets = self._build(codec.dim)
+        for net in nets.values():
+            net.reset(gen)
+        return FitInputs(x_f=torch.from_numpy(impulse), x_p=codec.encode(phrases), t_p=codec.targets(phrases),
+                         codec=codec, gen=gen, nets=nets)
+
+    def _train(self, fit: "FitInputs", epoch_loss: Callable[[], torch.Tensor], *, progress: bool) -> None:
+        """Minimise ``epoch_loss`` over ``fit.nets`` with the model's optimiser params; sets the learned state."""
+        p = self.params
+        self.loss_ = training.train(
+            fit.nets, epoch_loss, epochs=int(p["epochs"]), lr=float(p["lr"]), precision=p["precision"],
+            progress=progress, desc=self.name,
+        )
+        self.nets_ = fit.nets
+        self.phrase_dim_ = fit.codec.dim
+        self.n_train_ = len(fit.x_f)
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "nets_"):
