@@ -148,10 +148,12 @@ stages:
       - stages/report.py
       - forcelang/report.py
       - forcelang/metrics.py
+      - forcelang/preprocess.py
       - forcelang/vocab.py
     params:
       - eval.settings
       - eval.models
+      - translate.smooth
     outs:
       - reports/results.parquet:
           cache: false

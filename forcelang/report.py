@@ -31,6 +31,7 @@ import pandas as pd
 
 from forcelang import io, vocab
 from forcelang.metrics import LOWER_IS_BETTER, METRICS
+from forcelang.preprocess import impulse_to_force
 
 #: Settings whose splits each hold out one word (or participant): they get one row-per-split figure per metric.
 PER_HELD_OUT = ("ood_modifier", "ood_direction", "loso")
@@ -146,21 +147,20 @@ def held_out_table(results: pd.DataFrame, setting: str, metric: str, models: Seq
     return table
 
 
-def force_curves(impulse: np.ndarray, dt: float) -> np.ndarray:
-    """Force (3, steps) from a flattened impulse (768,): the first difference (from J = 0 before t0) over dt."""
-    j = np.asarray(impulse, dtype=np.float64).reshape(3, -1)
-    return np.diff(j, axis=1, prepend=0.0) / dt
-
-
 def _phrase_label(modifier: str, direction: str) -> str:
     return vocab.phrase_text(modifier, direction) or "(empty phrase)"
 
 
 def examples(
     setting: str, eval_dir: Path, models: Sequence[str], *, profiles: Mapping[str, np.ndarray], index: pd.DataFrame,
-    path: Path,
+    path: Path, smooth: int = 1,
 ) -> pd.DataFrame:
-    """Draw ``figures/examples_<setting>.png``; return its table of predicted phrases (rows of ``examples.csv``)."""
+    """Draw ``figures/examples_<setting>.png``; return its table of predicted phrases (rows of ``examples.csv``).
+
+    Forces are the derivative of the impulses (:func:`forcelang.preprocess.impulse_to_force`); the predictions are
+    smoothed over ``smooth`` steps as ``forcelang translate`` does (a first difference amplifies the step-to-step
+    jitter of a predicted impulse), the reference is drawn as measured.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -173,7 +173,7 @@ def examples(
     test = first[first.split == split]
     picks = test.iloc[np.linspace(0, len(test) - 1, min(EXAMPLES_PER_SETTING, len(test))).round().astype(int)]
     t = np.asarray(profiles["t"], dtype=np.float64)
-    dt = float(t[1] - t[0])
+    duration = float(t[-1])
     by_row = index.set_index("row")
     fig, axes = plt.subplots(len(picks), 1 + len(models), figsize=(2.6 * (1 + len(models)), 2.2 * len(picks)),
                              sharex=True, squeeze=False)
@@ -194,7 +194,8 @@ def examples(
                           "FDAcc": float(scored["FDAcc"])})
         for c, (name, label, impulse) in enumerate(curves):
             ax = axes[r, c]
-            for (axis, colour), f in zip(AXIS_COLOURS, force_curves(impulse, dt)):
+            force = impulse_to_force(impulse, duration=duration, smooth=1 if c == 0 else smooth)
+            for (axis, colour), f in zip(AXIS_COLOURS, force):
                 ax.plot(t, f, color=colour, lw=1, label=axis)
             ax.set_title(f"{name}\n{label}", fontsize=7)
             ax.tick_params(labelsize=6)
@@ -202,7 +203,8 @@ def examples(
     for ax in axes[-1]:
         ax.set_xlabel("t [s]", fontsize=7)
     axes[0, 0].legend(fontsize=6, loc="upper right")
-    fig.suptitle(f"{setting}, split {split}: reference vs phrase->force of the true phrase; titles: force->phrase",
+    fig.suptitle(f"{setting}, split {split}: reference vs phrase->force of the true phrase (smoothed over {smooth} "
+                 "steps); titles: force->phrase",
                  fontsize=8)
     fig.tight_layout()
     with io.atomic_path(path) as tmp:
@@ -254,6 +256,7 @@ def write_report(
     out_dir: str | os.PathLike,
     settings: Sequence[str],
     models: Sequence[str],
+    smooth: int = 1,
 ) -> dict[str, Any]:
     """Write every report output (module docstring) into ``out_dir``; return the metrics.json content."""
     eval_dir, out = Path(eval_dir), Path(out_dir)
@@ -278,7 +281,7 @@ def write_report(
                         title=f"{setting}: {metric}", ylabel=HELD_OUT_LABEL[setting])
         names.append(f"examples_{setting}.png")
         example_tables.append(examples(setting, eval_dir, models, profiles=profiles, index=index,
-                                       path=fig_dir / names[-1]))
+                                       path=fig_dir / names[-1], smooth=smooth))
         figures[setting] = [f"figures/{n}" for n in names]
         expected.update(names)
     for stale in fig_dir.iterdir():  # figures of settings no longer run

@@ -17,6 +17,7 @@ def main() -> None:
             out_dir="reports",
             settings=ev["settings"],
             models=ev["models"],
+            smooth=int(params["translate"]["smooth"]),
         )
         run.log_metrics({f"{setting}.{model}.{metric}": stats["mean"]
                          for setting, by_model in summary.items()

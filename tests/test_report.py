@@ -9,7 +9,7 @@ from scipy import stats
 
 from forcelang import io
 from forcelang.metrics import METRICS
-from forcelang.report import force_curves, leaders, row_zscores, write_report
+from forcelang.report import leaders, row_zscores, write_report
 
 MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_S"]
 SETTINGS = {"in_distribution": [("seed00", None), ("seed01", None), ("seed02", None)],
@@ -92,10 +92,3 @@ def test_leaders_and_zscores():
     z = row_zscores(pd.DataFrame({"A": [1.0, 1.0, 5.0], "B": [3.0, 1.0, 5.0]}, index=["FPAcc", "FDAcc", "ModSim"]))
     assert z.loc["FPAcc"].tolist() == [1.0, -1.0] and z.loc["FDAcc"].tolist() == [0.0, 0.0]
 
-
-def test_force_is_the_derivative_of_the_impulse():
-    dt = 4 / 256
-    force = np.zeros((3, 256))
-    force[1, 10:50] = 3.0
-    impulse = np.cumsum(force * dt, axis=1).reshape(-1)
-    np.testing.assert_allclose(force_curves(impulse, dt), force, atol=1e-12)
