@@ -73,7 +73,9 @@ stages:
       - data/processed/word_embeddings.npz
 
   splits:
-    cmd: python -m stages.splits
+    matrix:
+      setting: ${eval.settings}
+    cmd: python -m stages.splits ${item.setting}
     deps:
       - data/processed/index.parquet
       - stages/splits.py
@@ -81,13 +83,9 @@ stages:
       - forcelang/vocab.py
     params:
       - eval.seed
-      - eval.settings
-      - eval.in_distribution
-      - eval.ood_modifier
-      - eval.ood_direction
-      - eval.loso
+      - eval.${item.setting}
     outs:
-      - data/processed/splits.json
+      - data/processed/splits/${item.setting}.json
 
   # Binary-phrase models: do not read the SBERT phrase embeddings, so changing embed.sbert_model leaves them be.
   evaluate_b:
@@ -98,7 +96,7 @@ stages:
     deps:
       - data/processed/profiles.npz
       - data/processed/index.parquet
-      - data/processed/splits.json
+      - data/processed/splits/${item.setting}.json
       - data/processed/word_embeddings.npz
       - stages/evaluate.py
       - forcelang/evaluate.py
@@ -122,7 +120,7 @@ stages:
     deps:
       - data/processed/profiles.npz
       - data/processed/index.parquet
-      - data/processed/splits.json
+      - data/processed/splits/${item.setting}.json
       - data/processed/word_embeddings.npz
       - data/processed/phrase_embeddings.npz
       - stages/evaluate.py

@@ -1,7 +1,7 @@
 """Fit and score one model on every split of one setting: worker pool, per-split checkpoints, the stage's outputs.
 
 Where it sits: ``python -m stages.evaluate SETTING MODEL`` (the ``evaluate_{b,s}@(setting, model)`` stages) calls
-:func:`evaluate_setting` with the splits of ``data/processed/splits.json``. For each split a worker process trains
+:func:`evaluate_setting` with the splits of ``data/processed/splits/<setting>.json``. For each split a worker process trains
 ``MODEL`` on the train rows (scaled units, seed from :func:`split_seed`), predicts the test rows both ways, maps the
 predicted impulses back to newton-seconds with each test trial's own participant ``scale`` and scores them with
 :func:`forcelang.metrics.score`. Outputs in ``reports/eval/<setting>/<MODEL>/``:
@@ -218,7 +218,7 @@ def evaluate_setting(
     if model not in params:
         raise ValueError(f"params.yaml has no section {model!r}")
     if not splits:
-        raise ValueError(f"splits.json: setting {setting!r} has no splits")
+        raise ValueError(f"splits: setting {setting!r} has no splits")
     if uses_phrase_table(model) and inputs.phrases is None:
         raise ValueError(f"{model} needs the phrase table (data/processed/phrase_embeddings.npz)")
     if not uses_phrase_table(model):
@@ -232,7 +232,7 @@ def evaluate_setting(
     hashes = inputs.hashes()
     stems = [checkpoint_stem(s["name"]) for s in splits]
     if len(set(stems)) != len(stems):
-        raise ValueError(f"splits.json: setting {setting!r} has duplicate split names")
+        raise ValueError(f"splits: setting {setting!r} has duplicate split names")
 
     summary = EvalSummary()
     tasks = []

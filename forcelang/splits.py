@@ -1,7 +1,7 @@
 """Train/test splits of the experiments (SPEC §7, plus ``loso``), made once so that every model sees the same ones.
 
 Where it sits: the ``splits`` stage reads ``data/processed/index.parquet`` and the ``eval:`` params and writes
-``data/processed/splits.json`` = ``{setting: [{"name", "held_out", "train": [row...], "test": [row...]}]}``; every
+``data/processed/splits/<setting>.json`` = ``{setting: [{"name", "held_out", "train": [row...], "test": [row...]}]}``; every
 ``evaluate_*@(setting, model)`` stage reads it. Rows are the ``row`` ids of the index (sorted lists).
 
 - ``in_distribution``: ``seeds`` random splits of all rows, ``test_fraction`` of them (at least one) in test;

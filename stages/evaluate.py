@@ -11,7 +11,6 @@ from pathlib import Path
 from forcelang import io, tracking
 from forcelang.evaluate import Inputs, evaluate_setting, uses_phrase_table
 
-SPLITS = "data/processed/splits.json"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -20,9 +19,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("model")
     args = parser.parse_args(argv)
     params = io.load_params()
-    splits = io.read_json(SPLITS)
+    splits_file = f"data/processed/splits/{args.setting}.json"  # written by the stage splits@SETTING
+    splits = io.read_json(splits_file)
     if args.setting not in splits:
-        raise SystemExit(f"{SPLITS} has no setting {args.setting!r} (has {', '.join(splits)}); rerun the splits stage")
+        raise SystemExit(f"{splits_file} has no setting {args.setting!r} (has {', '.join(splits)}); "
+                         f"rerun `dvc repro splits@{args.setting}`")
     inputs = Inputs(
         profiles=Path("data/processed/profiles.npz"),
         index=Path("data/processed/index.parquet"),

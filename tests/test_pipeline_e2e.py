@@ -94,6 +94,20 @@ def test_repro_writes_every_output(project):
     assert (project / "plots_html" / "index.html").exists()
 
 
+def test_one_settings_params_rerun_only_that_setting(project):
+    """Splits are one file per setting: a third in-distribution seed reruns that setting's splits, its five
+    evaluations and the report, and leaves the OOD and loso stages and the trained models alone."""
+    params = yaml.safe_load((project / "params.yaml").read_text())
+    params["eval"]["in_distribution"]["seeds"] = 3
+    (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    evaluations = {f"evaluate_b@in_distribution-{m}" for m in ("SVM_KNN", "DMLP_B", "DAE_B")} | {
+        f"evaluate_s@in_distribution-{m}" for m in ("DMLP_S", "DAE_S")}
+    assert stages_run(sh("dvc", "repro", cwd=project)) == {"splits@in_distribution", "report"} | evaluations
+    results = pd.read_parquet(project / "reports" / "results.parquet")
+    assert results[results.setting == "in_distribution"]["split"].nunique() == 3
+    assert json.loads(sh("dvc", "status", "--json", cwd=project)) == {}
+
+
 def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     """Tracking is switched on for this second repro only (``tracking.*`` is no stage's param), into a temporary
     SQLite store: the pipeline run holds one run per executed stage, evaluation stages a nested run per
@@ -128,7 +142,7 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     child = nested["in_distribution/DAE_S"]
     assert child.data.tags["mlflow.parentRunId"] == stage_runs["evaluate_s@in_distribution-DAE_S"].info.run_id
     history = client.get_metric_history(child.info.run_id, "PhraseSim")
-    assert sorted(m.step for m in history) == [0, 1]  # one step per in-distribution split
+    assert sorted(m.step for m in history) == [0, 1, 2]  # one step per in-distribution split (3 seeds by now)
     assert "in_distribution.DAE_S.FPAcc" in child.data.metrics
 
     artifacts = {a.path for a in client.list_artifacts(stage_runs["report"].info.run_id)}
