@@ -42,6 +42,7 @@ stages:
     params:
       - preprocess.duration
       - preprocess.steps
+      - preprocess.trim
     outs:
       - data/processed/profiles.npz
       - data/processed/index.parquet
@@ -56,6 +57,7 @@ stages:
       - forcelang/vocab.py
     params:
       - embed.sbert_model
+      - embed.direction_join
       - embed.batch_size
     outs:
       - data/processed/phrase_embeddings.npz
@@ -69,6 +71,7 @@ stages:
       - forcelang/vocab.py
     params:
       - metrics.sbert_model
+      - metrics.direction_join
     outs:
       - data/processed/word_embeddings.npz
 
@@ -106,6 +109,7 @@ stages:
       - forcelang/vocab.py
     params:
       - ${item.model}
+      - binary
       - train.threads
       - train.precision
     outs:
@@ -137,21 +141,53 @@ stages:
       - reports/eval/${item.setting}/${item.model}:
           persist: true
 
+  # Every MVV phrase through each trained model to force and back through each model to a phrase.
+  roundtrip:
+    cmd: python -m stages.roundtrip
+    deps:
+      - models
+      - stages/roundtrip.py
+      - forcelang/roundtrip.py
+      - forcelang/models
+      - forcelang/phrases.py
+      - forcelang/vocab.py
+    params:
+      - eval.models
+    outs:
+      - reports/roundtrip.csv:
+          cache: false
+
   report:
     cmd: python -m stages.report
     deps:
       - reports/eval
+      - reports/roundtrip.csv
       - data/processed/index.parquet
       - data/processed/profiles.npz
+      - data/processed/phrase_embeddings.npz
+      - data/processed/word_embeddings.npz
       - stages/report.py
       - forcelang/report.py
+      - forcelang/roundtrip.py
+      - forcelang/faithful.py
       - forcelang/metrics.py
       - forcelang/preprocess.py
       - forcelang/vocab.py
-    params:
+    params:   # the evaluations already depend on the rest; these are what the configuration section prints
       - eval.settings
       - eval.models
       - translate.smooth
+      - data
+      - preprocess
+      - embed.direction_join
+      - metrics.direction_join
+      - binary
+      - SVM_KNN
+      - DMLP_B
+      - DMLP_S
+      - DAE_B
+      - DAE_S
+      - train.precision
     outs:
       - reports/results.parquet:
           cache: false
@@ -178,6 +214,7 @@ stages:
       - forcelang/phrases.py
     params:
       - ${item.model}
+      - binary
       - train.threads
       - train.precision
     outs:

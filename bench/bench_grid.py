@@ -28,7 +28,7 @@ import pandas as pd
 
 from forcelang import io, metrics, sbert, vocab
 from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, resolve_workers, split_seed, uses_phrase_table
-from forcelang.models import make_model
+from forcelang.models import binary_vector, make_model
 from forcelang.models.training import set_threads
 from forcelang.phrases import PhraseTable
 from forcelang.splits import make_splits
@@ -66,6 +66,7 @@ def plain_way(splits: list[dict], params: dict, inputs: Inputs, models: list[str
         train, test = np.asarray(split["train"]), np.asarray(split["test"])
         for name in models:
             model = make_model(name, params[name], phrase_table=table if uses_phrase_table(name) else None,
+                               binary=binary_vector(params, phrases),
                                seed=split_seed(params[name].get("seed", 0), "in_distribution", i))
             model.fit(impulse[train], [phrases[r] for r in train])
             pred = model.phrase_to_force([phrases[r] for r in test]) * scale[test]

@@ -35,7 +35,7 @@ from forcelang.models import MODELS, make_model
 from forcelang.models.losses import info_nce, mse, slot_cross_entropy
 from forcelang.models.nets import BinaryCodec, SbertCodec
 from forcelang.models.training import set_threads
-from forcelang.phrases import BINARY_DIM, PhraseTable
+from forcelang.phrases import BinaryVector, PhraseTable
 
 PROCESSED = Path("data/processed")
 NEURAL = ("DMLP_B", "DMLP_S", "DAE_B", "DAE_S")
@@ -85,7 +85,8 @@ def plain_fit(
     name: str, impulse: np.ndarray, phrases: list[vocab.Phrase], table: PhraseTable, epochs: int
 ) -> tuple[float, float]:
     torch.manual_seed(0)
-    codec = SbertCodec(table) if name.endswith("_S") else BinaryCodec()
+    codec = SbertCodec(table) if name.endswith("_S") else BinaryCodec(BinaryVector.for_data("data_words", phrases),
+                                                                      "vector_mean")
     x_f, x_p, t_p = torch.from_numpy(impulse), codec.encode(phrases), codec.targets(phrases)
     p = codec.dim
     if name.startswith("DMLP"):
@@ -141,7 +142,7 @@ def main() -> None:
     print(f"data: {source}, n = {n}; epochs per fit = {args.epochs} (seconds below scaled to 1024 epochs)")
     print(f"{'model':8} {'run':10} {'threads':>7} {'s/fit':>8} {'cpu s/fit':>9} {'ms/epoch':>9} {'GFLOP/s':>8}")
     for name in args.models:
-        p = table.dim if name.endswith("_S") else BINARY_DIM
+        p = table.dim if name.endswith("_S") else BinaryVector.for_data("data_words", phrases).dim
         runs: list[tuple[str, int, tuple[float, float]]] = []
         set_threads(args.threads)
         # every timed fit follows a 2-epoch warm-up fit of the same shapes (allocator, oneDNN kernel selection)

@@ -126,7 +126,29 @@ def fetch_sbert(
     from forcelang.sbert_fetch import fetch_mpnet
 
     folder = fetch_mpnet(dest)
-    typer.echo(f"{folder}: use it with -S embed.sbert_model={folder} -S metrics.sbert_model={folder}")
+    typer.echo(f"{folder}: the default encoder (embed.sbert_model / metrics.sbert_model: all-mpnet-base-v2) is ready")
+
+
+@app.command("exp-args")
+def exp_args(
+    file: Path = typer.Argument(..., exists=True, dir_okay=False, help="A YAML file of params sections to set."),
+) -> None:
+    """Print `dvc exp run` flags (`-S key=value ...`) that set every value of a params YAML file, e.g.
+    `dvc exp run -n improvements $(forcelang exp-args params/improvements.yaml)`."""
+    import yaml
+
+    def flags(prefix: str, value) -> list[str]:
+        if isinstance(value, dict):
+            return [f for key, v in value.items() for f in flags(f"{prefix}.{key}" if prefix else str(key), v)]
+        text = yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+        if any(c.isspace() for c in text):
+            raise typer.BadParameter(f"{file}: {prefix} = {text!r} holds a space; set it with -S by hand")
+        return ["-S", f"{prefix}={text}"]
+
+    values = yaml.safe_load(file.read_text(encoding="utf-8")) or {}
+    if not isinstance(values, dict):
+        raise typer.BadParameter(f"{file}: expected a mapping of params sections")
+    typer.echo(" ".join(flags("", values)))
 
 
 def main(argv: Optional[List[str]] = None) -> None:

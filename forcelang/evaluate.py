@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, metrics
+from forcelang.phrases import BinaryVector
 from forcelang.progress import bar
 
 CHECKPOINTS = "checkpoints"
@@ -75,10 +76,12 @@ def split_seed(base_seed: int, setting: str, split_index: int) -> int:
 
 def split_key(
     *, split: Mapping[str, Any], model: str, model_params: Mapping[str, Any], train_params: Mapping[str, Any],
-    hashes: Mapping[str, str], seed: int,
+    hashes: Mapping[str, str], seed: int, binary: Mapping[str, Any] | None = None,
 ) -> str:
-    """Hash of everything a split's result depends on: rows, model + params, threads/precision, input contents."""
+    """Hash of everything a split's result depends on: rows, model + params, the binary vector, threads/precision,
+    input contents."""
     payload = {
+        "binary": binary,
         "train": split["train"], "test": split["test"], "model": model, "params": dict(model_params),
         "threads": train_params.get("threads"), "precision": train_params.get("precision"),
         "inputs": dict(sorted(hashes.items())), "seed": seed,
@@ -139,8 +142,9 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     index = data["index"]
     phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
     start = time.perf_counter()
-    model = make_model(task["model"], task["model_params"], phrase_table=data["phrases"], seed=task["seed"],
-                       precision=task["precision"])
+    binary = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else None
+    model = make_model(task["model"], task["model_params"], phrase_table=data["phrases"], binary=binary,
+                       seed=task["seed"], precision=task["precision"])
     model.fit(data["impulse"][train], [phrases[i] for i in train])
     fit_seconds = time.perf_counter() - start
     true_phrases = [phrases[i] for i in test]
@@ -228,6 +232,12 @@ def evaluate_setting(
     folder.mkdir(parents=True, exist_ok=True)
     model_params = dict(params[model])
     train_params = dict(params.get("train", {}))
+    binary = None
+    if not uses_phrase_table(model):
+        # Over every trial of the data set (the authors' code builds its word list before splitting).
+        index = pd.read_parquet(inputs.index, columns=["modifier", "direction"])
+        phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
+        binary = BinaryVector.for_data(str(params["binary"]["vector"]), phrases).config
     threads = int(train_params.get("threads", 1))
     hashes = inputs.hashes()
     stems = [checkpoint_stem(s["name"]) for s in splits]
@@ -239,13 +249,13 @@ def evaluate_setting(
     for i, (split, stem) in enumerate(zip(splits, stems)):
         seed = split_seed(model_params.get("seed", 0), setting, i)
         key = split_key(split=split, model=model, model_params=model_params, train_params=train_params,
-                        hashes=hashes, seed=seed)
+                        hashes=hashes, seed=seed, binary=binary)
         if _reusable(folder, stem, key):
             summary.reused.append(split["name"])
             continue
         summary.fitted.append(split["name"])
         tasks.append({"split": dict(split), "model": model, "model_params": model_params, "seed": seed,
-                      "key": key, "threads": threads, "precision": train_params.get("precision"), "inputs": inputs, "hashes": hashes,
+                      "key": key, "binary": binary, "threads": threads, "precision": train_params.get("precision"), "inputs": inputs, "hashes": hashes,
                       "checkpoints": str(folder)})
     keep = {f"{stem}{ext}" for stem in stems for ext in (".json", ".npz")}
     for stale in folder.iterdir():

@@ -11,7 +11,8 @@ test trial's own participant scale before scoring):
 - FDAcc: cosine of the final impulses J(T) (steps 255, 511, 767), 0 where either norm is below
   :data:`ZERO_IMPULSE_TOL`;
 - ModSim / DirSim: cosine of the metric encoder's vectors of the predicted and true modifier / direction text
-  (``vocab.direction_text``: "left and up"); identical words score exactly 1.0;
+  (``vocab.direction_text`` with the table's ``metrics.direction_join``: "left up" as the authors' code, or
+  "left and up"); identical words score exactly 1.0;
 - PhraseSim = (ModSim + DirSim) / 2.
 """
 
@@ -38,7 +39,9 @@ STEPS = 256
 class WordTable:
     """Metric-encoder vectors of the metric vocabulary, looked up by word (``""`` included)."""
 
-    def __init__(self, *, words: Sequence[str], vectors: np.ndarray, model: str) -> None:
+    def __init__(
+        self, *, words: Sequence[str], vectors: np.ndarray, model: str, join: str = vocab.DEFAULT_JOIN
+    ) -> None:
         words = [str(w) for w in words]
         vectors = np.asarray(vectors, dtype=np.float64)
         if vectors.ndim != 2 or len(vectors) != len(words):
@@ -50,6 +53,8 @@ class WordTable:
         self._row = {w: i for i, w in enumerate(words)}
         self.words = words
         self.model = str(model)
+        vocab.direction_text("", join)  # rejects an unknown join
+        self.join = join
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike) -> "WordTable":
@@ -57,7 +62,9 @@ class WordTable:
         missing = [k for k in ("word", "vector", "model") if k not in arrays]
         if missing:
             raise ValueError(f"{Path(path)}: missing arrays {missing} (expected the embed_words stage's layout)")
-        return cls(words=arrays["word"].tolist(), vectors=arrays["vector"], model=str(arrays["model"]))
+        # tables written before the join was a param held "left and up"
+        join = str(arrays["direction_join"]) if "direction_join" in arrays else "and"
+        return cls(words=arrays["word"].tolist(), vectors=arrays["vector"], model=str(arrays["model"]), join=join)
 
     def _rows(self, words: Sequence[str]) -> np.ndarray:
         rows = np.empty(len(words), dtype=np.int64)
@@ -66,21 +73,23 @@ class WordTable:
             if j is None:
                 raise KeyError(
                     f"word {i} {word!r} is not in the metric word table (model {self.model!r}; "
-                    f"expected '' or an MVV modifier or a direction text like 'left and up')"
+                    f"expected '' or an MVV modifier or a direction text like {vocab.direction_text('left-up', self.join)!r})"
                 )
             rows[i] = j
         return rows
 
     def vector(self, word: str) -> np.ndarray:
-        """Unit vector of one word (KeyError naming the word when it is not in the table)."""
-        return self._unit[self._rows([word])[0]].copy()
+        """Unit vector of one word or direction label (KeyError naming the word when it is not in the table)."""
+        return self._unit[self._rows([vocab.word_text(word, self.join)])[0]].copy()
 
     def similarity(self, pred: Sequence[str], true: Sequence[str]) -> np.ndarray:
-        """Cosine (n,) of each predicted word to its true word; identical words are set to exactly 1.0."""
+        """Cosine (n,) of each predicted word to its true word; identical words are set to exactly 1.0.
+
+        Words are modifiers, direction labels (``"left-up"``, looked up as their text) or ``""``."""
         if len(pred) != len(true):
             raise ValueError(f"{len(pred)} predicted words but {len(true)} true words")
-        a = self._unit[self._rows(pred)]
-        b = self._unit[self._rows(true)]
+        a = self._unit[self._rows([vocab.word_text(w, self.join) for w in pred])]
+        b = self._unit[self._rows([vocab.word_text(w, self.join) for w in true])]
         sim = np.einsum("ij,ij->i", a, b)
         sim[np.array([p == t for p, t in zip(pred, true)], dtype=bool)] = 1.0
         return sim
@@ -123,10 +132,8 @@ def modsim(pred_modifiers: Sequence[str], true_modifiers: Sequence[str], table: 
 
 
 def dirsim(pred_directions: Sequence[str], true_directions: Sequence[str], table: WordTable) -> np.ndarray:
-    """DirSim on direction texts: ``"left-up"`` is looked up as ``"left and up"``."""
-    return table.similarity(
-        [vocab.direction_text(d) for d in pred_directions], [vocab.direction_text(d) for d in true_directions]
-    )
+    """DirSim on direction texts: ``"left-up"`` is looked up as the table renders it ("left up" by default)."""
+    return table.similarity(list(pred_directions), list(true_directions))
 
 
 def phrasesim(mod: np.ndarray, dir_: np.ndarray) -> np.ndarray:

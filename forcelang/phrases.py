@@ -1,18 +1,20 @@
-"""Phrase encodings (SPEC §4): the 62-d binary phrase vector, the SBERT phrase table, and open-vocabulary mapping.
+"""Phrase encodings: the binary phrase vector, the SBERT phrase table, and open-vocabulary mapping.
 
 Where it sits: the ``embed`` stage builds a :class:`PhraseTable` once (SBERT vectors of the 235 MVV phrases and of
 every free-text phrase of the data set) and writes ``data/processed/phrase_embeddings.npz``; the models read it back
-with :meth:`PhraseTable.from_npz` and never load SBERT to encode training phrases again. The binary models use
-:func:`binary_encode` / :func:`binary_decode` / :func:`slot_targets`; the ``*_S`` models decode with
-:meth:`PhraseTable.nearest`; ``translate`` maps arbitrary text with :func:`open_vocabulary`.
+with :meth:`PhraseTable.from_npz` and never load SBERT to encode training phrases again. The binary models
+(``SVM_KNN``, ``DMLP_B``, ``DAE_B``) see phrases through a :class:`BinaryVector` built from the data set's words
+(:meth:`BinaryVector.for_data`); the ``*_S`` models decode with :meth:`PhraseTable.nearest`; ``translate`` maps
+arbitrary text with :func:`open_vocabulary`.
 """
 
 from __future__ import annotations
 
 import os
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -37,8 +39,117 @@ _EPS = 1e-12
 
 
 # ---------------------------------------------------------------- binary phrase vector
+#: ``binary.vector`` choices. ``data_words`` (default) is the authors' code as ``notebooks/results.ipynb`` ran it:
+#: two slots (the modifier, the direction words joined by a space), each one-hot over the data set's sorted word list
+#: (``np.unique`` of both columns, "" included), decoded by an argmax over every word of the slot. ``mvv62`` is
+#: SPEC §4's fixed vector: two slots over "" + the 12 modifiers + the 18 directions, decoded over the words valid
+#: for each slot.
+BINARY_VECTORS: tuple[str, ...] = ("data_words", "mvv62")
+
+_TEXT_DIRECTION = {vocab.direction_text(d, "space"): d for d in vocab.DIRECTIONS}
+
+
+def _slot_word_label(word: str) -> str:
+    """A decoded word of the ``data_words`` list back to the project's spelling ("down forward" -> "down-forward")."""
+    return _TEXT_DIRECTION.get(word, word)
+
+
+@dataclass(frozen=True)
+class BinaryVector:
+    """The binary phrase vector of the ``*_B`` models and the label codes of ``SVM_KNN``.
+
+    ``words`` is the vocabulary every slot shares, in code order (a word's label code is its index); a phrase is two
+    slot words, (modifier, direction). ``encode`` gives the one-hot vector (n, 2 * len(words)); a word outside the
+    list (a phrase of an MVV word the data set never used, e.g. in ``translate``) leaves its slot all zero.
+    """
+
+    kind: str
+    words: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if self.kind not in BINARY_VECTORS:
+            raise ValueError(f"binary.vector must be one of {', '.join(BINARY_VECTORS)}, got {self.kind!r}")
+        if len(set(self.words)) != len(self.words) or "" not in self.words:
+            raise ValueError(f"binary vector words must be distinct and include '' (got {len(self.words)} words)")
+
+    @classmethod
+    def for_data(cls, kind: str, phrases: Sequence[Phrase]) -> "BinaryVector":
+        """The vector of ``kind`` for a data set: ``data_words`` lists the sorted distinct slot words of
+        ``phrases`` (pass every trial of the data set, so a held-out word keeps its slot, as in the authors' code);
+        ``mvv62`` ignores ``phrases``."""
+        if kind == "mvv62":
+            return cls(kind, vocab.MODIFIER_SLOT)
+        if kind not in BINARY_VECTORS:
+            raise ValueError(f"binary.vector must be one of {', '.join(BINARY_VECTORS)}, got {kind!r}")
+        words = {""}
+        for modifier, direction in phrases:
+            words.update((str(modifier), vocab.direction_text(str(direction), "space")))
+        return cls(kind, tuple(sorted(words)))
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "BinaryVector":
+        return cls(str(config["kind"]), tuple(str(w) for w in config["words"]))
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, "words": list(self.words)}
+
+    @property
+    def size(self) -> int:
+        """Words per slot."""
+        return len(self.words)
+
+    @property
+    def dim(self) -> int:
+        return 2 * self.size
+
+    def _slot_words(self, phrase: Phrase) -> tuple[str, str]:
+        modifier, direction = phrase
+        if self.kind == "data_words":
+            return str(modifier), vocab.direction_text(str(direction), "space")
+        return str(modifier), str(direction)
+
+    def codes(self, phrases: Sequence[Phrase]) -> np.ndarray:
+        """Label codes int64 (n, 2): each slot word's index in :attr:`words`, -1 for a word outside the list.
+
+        ``mvv62`` checks each word against its slot and raises ``ValueError`` naming the phrase otherwise."""
+        if self.kind == "mvv62":
+            return np.stack(slot_targets(phrases), axis=1) if len(phrases) else np.zeros((0, 2), np.int64)
+        index = {w: i for i, w in enumerate(self.words)}
+        out = np.empty((len(phrases), 2), dtype=np.int64)
+        for i, phrase in enumerate(phrases):
+            out[i] = [index.get(w, -1) for w in self._slot_words(tuple(phrase))]
+        return out
+
+    def encode(self, phrases: Sequence[Phrase]) -> np.ndarray:
+        """One-hot float32 (n, :attr:`dim`)."""
+        codes = self.codes(phrases)
+        out = np.zeros((len(codes), 2, self.size), dtype=np.float32)
+        rows, slots = np.nonzero(codes >= 0)
+        out[rows, slots, codes[rows, slots]] = 1.0
+        return out.reshape(len(codes), self.dim)
+
+    def phrases_from_codes(self, codes: np.ndarray) -> list[Phrase]:
+        codes = np.asarray(codes, dtype=np.int64)
+        if self.kind == "mvv62":
+            return [(vocab.MODIFIER_SLOT[m], vocab.DIRECTION_SLOT[d]) for m, d in codes]
+        return [(_slot_word_label(self.words[m]), _slot_word_label(self.words[d])) for m, d in codes]
+
+    def decode(self, scores: np.ndarray) -> list[Phrase]:
+        """Phrases from (n, :attr:`dim`) scores: the argmax of each slot (``data_words``: over every word of the
+        list, as the authors' code, so a slot may in principle decode a word of the other kind; ``mvv62``: over the
+        words valid for the slot)."""
+        scores = np.asarray(scores)
+        if scores.ndim != 2 or scores.shape[1] != self.dim:
+            raise ValueError(f"binary phrase scores must have shape (n, {self.dim}), got {scores.shape}")
+        if self.kind == "mvv62":
+            return binary_decode(scores)
+        codes = np.argmax(scores.reshape(len(scores), 2, self.size), axis=2)
+        return self.phrases_from_codes(codes)
+
+
 def slot_targets(phrases: Sequence[Phrase]) -> tuple[np.ndarray, np.ndarray]:
-    """Class indices within each 31-word slot (int64, shape (n,)): the cross-entropy targets of the binary models.
+    """Class indices within each 31-word ``mvv62`` slot (int64, shape (n,)).
 
     Raises ``ValueError`` naming the phrase when a word is not valid for its slot.
     """
@@ -61,7 +172,7 @@ def slot_targets(phrases: Sequence[Phrase]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def binary_encode(phrases: Sequence[Phrase]) -> np.ndarray:
-    """One-hot binary phrase vectors, float32 (n, 62): slot 1 = modifier (or null), slot 2 = direction (or null)."""
+    """``mvv62`` one-hot vectors, float32 (n, 62): slot 1 = modifier (or null), slot 2 = direction (or null)."""
     mods, dirs = slot_targets(phrases)
     out = np.zeros((len(phrases), BINARY_DIM), dtype=np.float32)
     rows = np.arange(len(phrases))
@@ -71,7 +182,7 @@ def binary_encode(phrases: Sequence[Phrase]) -> np.ndarray:
 
 
 def binary_decode(scores: np.ndarray) -> list[Phrase]:
-    """Phrases from (n, 62) scores (logits, probabilities or one-hots): argmax of each slot over its valid words."""
+    """``mvv62`` phrases from (n, 62) scores: argmax of each slot over its valid words."""
     scores = np.asarray(scores)
     if scores.ndim != 2 or scores.shape[1] != BINARY_DIM:
         raise ValueError(f"binary phrase scores must have shape (n, {BINARY_DIM}), got {scores.shape}")
@@ -104,10 +215,11 @@ class PhraseTable:
         vectors: np.ndarray,
         model: str,
         texts: Sequence[str] | None = None,
+        join: str = vocab.DEFAULT_JOIN,
     ) -> None:
         phrases = [(str(m), str(d)) for m, d in phrases]
         vectors = np.asarray(vectors, dtype=np.float32)
-        texts = [vocab.phrase_text(*p) for p in phrases] if texts is None else [str(t) for t in texts]
+        texts = [vocab.phrase_text(*p, join) for p in phrases] if texts is None else [str(t) for t in texts]
         if vectors.ndim != 2 or len(vectors) != len(phrases) or len(texts) != len(phrases):
             raise ValueError(
                 f"phrase table: {len(phrases)} phrases, {len(texts)} texts and vectors of shape {vectors.shape} "
@@ -120,15 +232,17 @@ class PhraseTable:
         self._texts = texts
         self._vectors = vectors
         self._model = str(model)
+        vocab.direction_text("", join)  # rejects an unknown join with a clear error
+        self._join = join
         self._text_row = {t: i for i, t in enumerate(texts)}
         self._is_mvv = np.array(
-            [p in _MVV_INDEX and t == vocab.phrase_text(*p) for p, t in zip(phrases, texts)], dtype=bool
+            [p in _MVV_INDEX and t == vocab.phrase_text(*p, join) for p, t in zip(phrases, texts)], dtype=bool
         )
         mvv_rows = {phrases[i]: i for i in np.flatnonzero(self._is_mvv)}
         missing = [p for p in vocab.MVV_PHRASES if p not in mvv_rows]
         if missing:
             raise ValueError(
-                f"phrase table lacks {len(missing)} of the 235 MVV phrases (rendered with vocab.phrase_text), "
+                f"phrase table lacks {len(missing)} of the 235 MVV phrases (rendered with vocab.phrase_text, join {join!r}), "
                 f"e.g. {missing[:3]!r}"
             )
         self._mvv_rows = np.array([mvv_rows[p] for p in vocab.MVV_PHRASES], dtype=np.int64)
@@ -141,6 +255,15 @@ class PhraseTable:
     @property
     def model(self) -> str:
         return self._model
+
+    @property
+    def join(self) -> str:
+        """How the table's texts join compound directions (``embed.direction_join``)."""
+        return self._join
+
+    def text(self, phrase: Phrase) -> str:
+        """The table's rendering of a phrase label."""
+        return vocab.phrase_text(*phrase, self._join)
 
     @property
     def phrases(self) -> list[Phrase]:
@@ -212,6 +335,7 @@ class PhraseTable:
             "is_mvv": self._is_mvv.copy(),
             "vector": self._vectors,
             "model": np.array(self._model),
+            "direction_join": np.array(self._join),
         }
 
     def save_npz(self, path: str | os.PathLike) -> None:
@@ -229,6 +353,8 @@ class PhraseTable:
                 vectors=arrays["vector"],
                 model=str(arrays["model"]),
                 texts=arrays["text"].tolist(),
+                # tables written before the join was a param rendered "down and forward"
+                join=str(arrays["direction_join"]) if "direction_join" in arrays else "and",
             )
         except ValueError as err:
             raise ValueError(f"{Path(path)}: {err}") from None
@@ -241,13 +367,14 @@ class PhraseTable:
         extra_texts: Sequence[tuple[str, Phrase]] | Sequence[str] = (),
         model: str | None = None,
         batch_size: int = 64,
+        join: str = vocab.DEFAULT_JOIN,
     ) -> "PhraseTable":
         """Encode the 235 MVV phrases, then every extra text not already among them, in one pass.
 
         ``extra_texts`` holds ``(text, (modifier, direction))`` pairs (free-text phrases with their labels) or
         bare texts (labelled ``("", "")``). ``model`` is recorded (default: the encoder's own name).
         """
-        texts = [vocab.phrase_text(*p) for p in vocab.MVV_PHRASES]
+        texts = [vocab.phrase_text(*p, join) for p in vocab.MVV_PHRASES]
         phrases = list(vocab.MVV_PHRASES)
         seen = set(texts)
         for item in extra_texts:
@@ -258,10 +385,12 @@ class PhraseTable:
                 phrases.append(phrase)
         vectors = sbert.encode(encoder, texts, batch_size=batch_size)
         name = model if model is not None else sbert.encoder_name(encoder)
-        return cls(phrases=phrases, vectors=vectors, model=name, texts=texts)
+        return cls(phrases=phrases, vectors=vectors, model=name, texts=texts, join=join)
 
 
-def dataset_phrases(index: pd.DataFrame, *, source: str = "index") -> list[tuple[str, Phrase]]:
+def dataset_phrases(
+    index: pd.DataFrame, *, source: str = "index", join: str = vocab.DEFAULT_JOIN
+) -> list[tuple[str, Phrase]]:
     """Distinct free-text ``phrase`` values of a trial index with their ``(modifier, direction)`` labels, in order
     of first appearance, then the rendering (``vocab.phrase_text``) of every label outside the MVV (a modifier
     with no direction), so each training label has a vector. A text labelled two ways is an error naming both rows."""
@@ -280,12 +409,13 @@ def dataset_phrases(index: pd.DataFrame, *, source: str = "index") -> list[tuple
             )
     texts = [(text, label) for text, (_, label) in first.items()]
     outside = dict.fromkeys(label for _, (_, label) in first.items() if label not in _MVV_INDEX)
-    return texts + [(vocab.phrase_text(*label), label) for label in outside if vocab.phrase_text(*label) not in first]
+    rendered = [(vocab.phrase_text(*label, join), label) for label in outside]
+    return texts + [(text, label) for text, label in rendered if text not in first]
 
 
-def metric_words() -> list[str]:
+def metric_words(join: str = vocab.DEFAULT_JOIN) -> list[str]:
     """The words the ModSim / DirSim metrics compare: "" + the 12 modifiers + the 18 direction texts."""
-    return ["", *vocab.MODIFIERS, *(vocab.direction_text(d) for d in vocab.DIRECTIONS)]
+    return ["", *vocab.MODIFIERS, *(vocab.direction_text(d, join) for d in vocab.DIRECTIONS)]
 
 
 # ---------------------------------------------------------------- open vocabulary

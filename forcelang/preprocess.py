@@ -1,4 +1,7 @@
-"""From raw force samples to model inputs (SPEC §3): per-participant scaling, trim / zero-end / resample, impulse.
+"""From raw force samples to model inputs (SPEC §3): optional scaling, trim / zero-end / resample, impulse.
+
+The defaults are the authors' ``Dataset.load`` (SPEC §9): no scaling, samples with ``t < T`` kept, the last kept
+sample zeroed and a zero appended at ``T``, linear interpolation to ``N`` instants, cumulative sum times ``T / N``.
 
 Data flow: ``data/interim/trials.parquet`` -> :func:`normalize` (stage ``normalize``) ->
 ``normalized.parquet`` + ``norm_stats.csv`` -> :func:`profiles` (stage ``resample``) -> ``profiles.npz`` +
@@ -19,7 +22,11 @@ from scipy.ndimage import uniform_filter1d
 
 from forcelang import vocab
 
-NORMALIZE_METHODS: tuple[str, ...] = ("max_abs", "rms", "none")
+#: ``preprocess.normalize``: ``none`` (the authors' code, default), per participant ``max_abs`` / ``rms``, or one
+#: scale for the whole data set, ``dataset_max_abs`` (the largest |F| of every participant's trials).
+NORMALIZE_METHODS: tuple[str, ...] = ("none", "max_abs", "rms", "dataset_max_abs")
+#: ``preprocess.trim``: ``strict`` keeps samples with ``t < T`` (the authors' code), ``inclusive`` with ``t <= T``.
+TRIMS: tuple[str, ...] = ("strict", "inclusive")
 AXES: tuple[str, ...] = ("fx", "fy", "fz")
 KEYS: list[str] = ["participant", "procedure", "trial"]
 INDEX_COLUMNS: list[str] = [
@@ -31,11 +38,15 @@ def participant_scales(table: pd.DataFrame, method: str) -> pd.DataFrame:
     """One row per participant of ``table``: ``participant, method, scale`` (newtons; scaled = newtons / scale).
 
     ``max_abs``: the largest |F| over every sample, all three axes, of the participant's trials in ``table``;
-    ``rms``: the root mean square of those samples; ``none``: 1.0. Both statistics keep zero at zero and the
-    sign of every axis.
+    ``rms``: the root mean square of those samples; ``dataset_max_abs``: the largest |F| of the whole ``table``, the
+    same for every participant; ``none``: 1.0. Every statistic keeps zero at zero and the sign of every axis.
     """
     if method not in NORMALIZE_METHODS:
         raise ValueError(f"unknown normalization method {method!r}; expected one of {', '.join(NORMALIZE_METHODS)}")
+    if method == "dataset_max_abs":
+        whole = participant_scales(table.assign(participant="the data set"), "max_abs")["scale"].iloc[0]
+        participants = sorted(table["participant"].unique())
+        return pd.DataFrame({"participant": participants, "method": method, "scale": float(whole)})
     rows = []
     for participant, group in table.groupby("participant", sort=True):
         if method == "none":
@@ -74,17 +85,22 @@ def normalize(table: pd.DataFrame, *, procedures: Sequence[str], method: str) ->
     return normalized, stats
 
 
-def resample_trial(t: np.ndarray, forces: np.ndarray, *, duration: float = 4.0, steps: int = 256) -> np.ndarray:
+def resample_trial(
+    t: np.ndarray, forces: np.ndarray, *, duration: float = 4.0, steps: int = 256, trim: str = "strict"
+) -> np.ndarray:
     """Force tensor (3, steps) of one trial, resampled linearly on ``np.linspace(t0, duration, steps)``.
 
     ``t0 = t[0]``, the trial's first sample time; the window is ``[t0, duration]`` in the recording's own clock,
     so ``duration`` is an absolute time, not a length: a trial whose clock starts at t0 = 0.5 s is resampled
     over the 3.5 s from 0.5 s to 4 s (the authors' convention; every trial in the shipped and digitized data
-    starts at 0). Samples after ``duration`` are dropped (trim). The profile is taken to end at rest: the
-    force at the last kept sample is set to zero and, if that sample lies before ``duration``, a zero sample is
-    appended at ``duration`` -- so a trial ending at 2 s ramps linearly from its second-to-last sample to 0 at
-    its last sample and stays 0 until 4 s, and the last column of the result is always 0.
+    starts at 0). Trim: ``strict`` keeps the samples with ``t < duration`` (the authors' code), ``inclusive`` also
+    one at exactly ``duration``. The profile is taken to end at rest: the force at the last kept sample is set to
+    zero and, if that sample lies before ``duration``, a zero sample is appended at ``duration`` -- so a trial ending
+    at 2 s ramps linearly from its second-to-last sample to 0 at its last sample and stays 0 until 4 s, and the last
+    column of the result is always 0.
     """
+    if trim not in TRIMS:
+        raise ValueError(f"preprocess.trim must be one of {', '.join(TRIMS)}, got {trim!r}")
     t = np.asarray(t, dtype=float)
     forces = np.asarray(forces, dtype=float)
     if t.ndim != 1 or forces.shape != (t.size, 3):
@@ -95,7 +111,7 @@ def resample_trial(t: np.ndarray, forces: np.ndarray, *, duration: float = 4.0, 
     faults = np.flatnonzero(np.diff(t) <= 0.0)
     if faults.size:
         raise ValueError(f"sample times must be strictly increasing (first fault at sample {faults[0] + 1})")
-    kept = int(np.searchsorted(t, duration, side="right"))
+    kept = int(np.searchsorted(t, duration, side="left" if trim == "strict" else "right"))
     t, forces = t[:kept], forces[:kept].copy()
     forces[-1] = 0.0
     if t[-1] < duration:
@@ -134,16 +150,16 @@ def impulse_to_force(impulse: np.ndarray, *, duration: float, smooth: int = 1) -
 
 
 def preprocess_recording(
-    t: np.ndarray, forces: np.ndarray, *, scale: float, duration: float, steps: int
+    t: np.ndarray, forces: np.ndarray, *, scale: float, duration: float, steps: int, trim: str = "strict"
 ) -> np.ndarray:
     """One raw recording (t (n,), forces (n, 3) in newtons) -> model input float32 (3 * steps,), exactly as the
     pipeline does: divide by the participant's ``scale``, :func:`resample_trial`, :func:`integrate`, flatten."""
-    force = resample_trial(t, np.asarray(forces, dtype=float) / scale, duration=duration, steps=steps)
+    force = resample_trial(t, np.asarray(forces, dtype=float) / scale, duration=duration, steps=steps, trim=trim)
     return integrate(force, duration=duration).reshape(-1).astype(np.float32)
 
 
 def profiles(
-    table: pd.DataFrame, *, stats: pd.DataFrame, duration: float, steps: int
+    table: pd.DataFrame, *, stats: pd.DataFrame, duration: float, steps: int, trim: str = "strict"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, pd.DataFrame]:
     """Model inputs of a normalized table (columns of ``normalized.parquet``) and its ``norm_stats``.
 
@@ -162,7 +178,7 @@ def profiles(
     for i, row in enumerate(table.itertuples(index=False)):
         samples = np.column_stack([row.fx, row.fy, row.fz])
         try:
-            force[i] = resample_trial(np.asarray(row.t), samples, duration=duration, steps=steps)
+            force[i] = resample_trial(np.asarray(row.t), samples, duration=duration, steps=steps, trim=trim)
         except ValueError as err:
             raise ValueError(f"participant {row.participant!r} {row.procedure} trial {row.trial}: {err}") from None
     impulse = integrate(force, duration=duration).reshape(len(table), 3 * steps)

@@ -144,16 +144,26 @@ class ForceLanguage:
         return int(self.params["preprocess"]["steps"])
 
     @property
+    def trim(self) -> str:
+        return str(self.params["preprocess"]["trim"])
+
+    @property
     def normalize(self) -> str:
         return str(self.params["preprocess"]["normalize"])
 
     # ---- text -> phrase -> force
     def phrase_table(self) -> PhraseTable:
-        """The MVV candidates for open vocabulary: a ``*_S`` model's own table, else the 235 MVV phrases encoded
-        with ``embed.sbert_model``."""
+        """The MVV candidates for open vocabulary: the 235 MVV phrases rendered with ``translate.direction_join``
+        ("Move slightly down and forward.", as the authors' ``arbitrary_sentence_warpper``) and encoded with
+        ``embed.sbert_model``; a ``*_S`` model's own table when it was made that way."""
         if self._table is None:
+            join = str(self.params["translate"]["direction_join"])
             own = getattr(self.translator, "phrase_table", None)
-            self._table = own if own is not None else PhraseTable.encode(self.encoder())
+            encoder = self.encoder()
+            if own is not None and own.join == join and own.model == sbert.encoder_name(encoder):
+                self._table = own
+            else:
+                self._table = PhraseTable.encode(encoder, join=join)
         return self._table
 
     def encoder(self) -> "SentenceTransformer":
@@ -212,7 +222,7 @@ class ForceLanguage:
         problems = []
         for procedure, trial, t, forces in recordings:
             try:
-                resample_trial(t, forces, duration=self.duration, steps=self.steps)
+                resample_trial(t, forces, duration=self.duration, steps=self.steps, trim=self.trim)
             except ValueError as err:
                 where = "" if trial is None else f"{procedure} trial {trial}: "
                 problems.append(Problem(str(path), None, None, f"{where}{err}", procedure=procedure, trial=trial))
@@ -230,10 +240,12 @@ class ForceLanguage:
         moving = [i for i, (_, forces) in enumerate(recordings) if np.any(forces)]
         if not moving:
             return phrases
+        if scale is None and self.normalize == "dataset_max_abs":
+            scale = self.reference_scale  # one scale for the whole data set: the training data's, not the recording's
         if scale is None:
             scale = recording_scale([recordings[i][1] for i in moving], self.normalize)
-        inputs = np.stack([preprocess_recording(*recordings[i], scale=scale, duration=self.duration, steps=self.steps)
-                           for i in moving])
+        inputs = np.stack([preprocess_recording(*recordings[i], scale=scale, duration=self.duration, steps=self.steps,
+                                                trim=self.trim) for i in moving])
         for i, phrase in zip(moving, self.translator.force_to_phrase(inputs)):
             phrases[i] = phrase
         return phrases

@@ -37,9 +37,28 @@ def direction_words(direction: str) -> list[str]:
     return [w for w in direction.split("-") if w]
 
 
-def direction_text(direction: str) -> str:
-    """Direction as text: ``"down-forward"`` -> ``"down and forward"`` (SPEC §1)."""
-    return " and ".join(direction_words(direction))
+#: How a compound direction reads as text (params ``embed.direction_join`` / ``metrics.direction_join``):
+#: ``space`` = the authors' code ("down forward", SPEC §9, the default), ``and`` = SPEC §1 ("down and forward").
+DIRECTION_JOINS: dict[str, str] = {"space": " ", "and": " and "}
+DEFAULT_JOIN = "space"
+
+
+def _joiner(join: str) -> str:
+    try:
+        return DIRECTION_JOINS[join]
+    except KeyError:
+        raise ValueError(f"direction join must be one of {', '.join(DIRECTION_JOINS)}, got {join!r}") from None
+
+
+def direction_text(direction: str, join: str = DEFAULT_JOIN) -> str:
+    """Direction as text: ``"down-forward"`` -> ``"down forward"`` (``join="space"``, the authors' code) or
+    ``"down and forward"`` (``join="and"``, SPEC §1)."""
+    return _joiner(join).join(direction_words(direction))
+
+
+def word_text(word: str, join: str = DEFAULT_JOIN) -> str:
+    """Text of one decoded word: a direction label reads as :func:`direction_text`, anything else as itself."""
+    return direction_text(word, join) if word in DIRECTIONS else word
 
 
 def direction_vector(direction: str) -> np.ndarray:
@@ -69,12 +88,15 @@ def compound_direction(first: str, second: str = "") -> str:
     return candidate
 
 
-def phrase_text(modifier: str, direction: str) -> str:
-    """SBERT rendering of a phrase (SPEC §4): ``"Move {modifier} {direction words joined by ' and '}."``.
+def phrase_text(modifier: str, direction: str, join: str = DEFAULT_JOIN) -> str:
+    """SBERT rendering of a phrase: ``"Move {modifier} {direction words}."``, the direction words joined as
+    ``join`` says (``space``: "Move slightly down forward.", the authors' ``merge_phrase``; ``and``: "Move slightly
+    down and forward.", SPEC §4).
 
-    No double spaces when a word is empty; the empty phrase is ``""``.
+    No double spaces when a word is empty (the authors' code leaves one, "Move  forward."; the sentence encoders'
+    tokenizers split on whitespace, so both spellings give the same tokens); the empty phrase is ``""``.
     """
-    parts = [p for p in (modifier, direction_text(direction)) if p]
+    parts = [p for p in (modifier, direction_text(direction, join)) if p]
     if not parts:
         return ""
     return "Move " + " ".join(parts) + "."

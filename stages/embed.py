@@ -1,6 +1,6 @@
 """Stage ``embed``: SBERT vectors of the 235 MVV phrases and of every distinct free-text phrase of the data set.
 
-In: ``data/processed/index.parquet`` and params ``embed.sbert_model``, ``embed.batch_size``. Out:
+In: ``data/processed/index.parquet`` and params ``embed.sbert_model``, ``embed.direction_join``, ``embed.batch_size``. Out:
 ``data/processed/phrase_embeddings.npz`` (``text``, ``modifier``, ``direction``, ``is_mvv``, ``vector``, ``model``),
 read by the ``*_S`` models so that nothing later loads SBERT to encode the training phrases again.
 """
@@ -24,15 +24,18 @@ def main() -> None:
     with stage_run("embed", params, keys=["embed"]) as run:
         name = str(params["embed"]["sbert_model"])
         start = time.perf_counter()
+        join = str(params["embed"]["direction_join"])
         encoder = sbert.load_encoder(name)
+        index = pd.read_parquet(INDEX, columns=["phrase", "modifier", "direction"])
         table = PhraseTable.encode(
             encoder,
-            extra_texts=dataset_phrases(pd.read_parquet(INDEX, columns=["phrase", "modifier", "direction"]), source=INDEX),
+            extra_texts=dataset_phrases(index, source=INDEX, join=join),
             model=sbert.model_id(name),
             batch_size=int(params["embed"]["batch_size"]),
+            join=join,
         )
         table.save_npz(OUT)
-        run.set_tags({"sbert_model": table.model})
+        run.set_tags({"sbert_model": table.model, "direction_join": join})
         run.log_metrics(
             {"phrases": len(table.phrases), "dim": table.dim, "seconds": time.perf_counter() - start}
         )

@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> None:
         words=Path("data/processed/word_embeddings.npz"),
         phrases=Path("data/processed/phrase_embeddings.npz") if uses_phrase_table(args.model) else None,
     )
-    with tracking.stage_run(f"evaluate@{args.setting}-{args.model}", params, keys=[args.model, "train"]) as run:
+    with tracking.stage_run(f"evaluate@{args.setting}-{args.model}", params, keys=[args.model, "train", "binary"]) as run:
         summary = evaluate_setting(
             args.setting, args.model, splits=splits[args.setting], params=params, inputs=inputs,
             out_dir=f"reports/eval/{args.setting}/{args.model}", workers=params["eval"].get("workers", "auto"),

@@ -25,7 +25,8 @@ def main() -> None:
         stats = pd.read_csv(STATS, dtype={"participant": str})
         settings = params["preprocess"]
         impulse, force, t, index = profiles(
-            table, stats=stats, duration=float(settings["duration"]), steps=int(settings["steps"])
+            table, stats=stats, duration=float(settings["duration"]), steps=int(settings["steps"]),
+            trim=str(settings["trim"]),
         )
         io.save_npz(PROFILES, impulse=impulse, force=force, t=t)
         io.write_parquet(INDEX, index)

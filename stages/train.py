@@ -14,7 +14,7 @@ import pandas as pd
 import typer
 
 from forcelang import io
-from forcelang.models import make_model, model_class, save_model
+from forcelang.models import binary_vector, make_model, model_class, save_model
 from forcelang.models.training import set_threads
 from forcelang.phrases import PhraseTable
 from forcelang.tracking import stage_run
@@ -30,14 +30,15 @@ def main(model: str = typer.Argument(..., help="SVM_KNN, DMLP_B, DMLP_S, DAE_B o
     cls = model_class(model)
     settings = params.get("train") or {}
     set_threads(int(settings.get("threads", 1)))
-    with stage_run(f"train@{model}", params, keys=[model, "train"]) as run:
+    with stage_run(f"train@{model}", params, keys=[model, "train", "binary"]) as run:
         impulse = io.load_npz(PROFILES)["impulse"]
         index = pd.read_parquet(INDEX, columns=["modifier", "direction"])
         if len(index) != len(impulse):
             raise ValueError(f"{INDEX} has {len(index)} rows but {PROFILES} holds {len(impulse)} profiles; rerun resample")
         phrases = list(zip(index["modifier"].tolist(), index["direction"].tolist()))
         table = PhraseTable.from_npz(PHRASE_EMBEDDINGS) if cls.phrase_encoding == "sbert" else None
-        translator = make_model(model, params[model], phrase_table=table, precision=settings.get("precision"))
+        translator = make_model(model, params[model], phrase_table=table, binary=binary_vector(params, phrases),
+                                precision=settings.get("precision"))
         translator.fit(impulse, phrases, progress=True)
         out = save_model(translator, MODELS_DIR / model)
         metrics = {"trials": len(phrases)}

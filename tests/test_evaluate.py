@@ -36,7 +36,8 @@ def data(tmp_path) -> tuple[Inputs, pd.DataFrame]:
     io.write_parquet(tmp_path / "index.parquet", index)
     words = metric_words()
     table_vectors = rng.normal(size=(len(words), 6)).astype(np.float32)
-    io.save_npz(tmp_path / "words.npz", word=np.array(words), vector=table_vectors, model=np.array("random"))
+    io.save_npz(tmp_path / "words.npz", word=np.array(words), vector=table_vectors, model=np.array("random"),
+                direction_join=np.array("space"))
     PhraseTable(phrases=vocab.MVV_PHRASES, vectors=rng.normal(size=(235, 6)), model="random").save_npz(
         tmp_path / "phrases.npz")
     inputs = Inputs(profiles=tmp_path / "profiles.npz", index=tmp_path / "index.parquet",
@@ -50,9 +51,9 @@ def the_splits(index, seeds=2):
                        ood_direction={"words": "all"}, loso={})
 
 
-DMLP = {k: TINY[k] for k in ("hidden", "dropout", "epochs", "lr", "noise", "seed")}
+DMLP = {k: TINY[k] for k in ("hidden", "epochs", "lr", "noise", "seed")}
 PARAMS = {"SVM_KNN": {"C": 32.0, "gamma": "scale", "k": 1}, "DMLP_B": DMLP, "DAE_S": {**TINY},
-          "train": {"threads": 1}}
+          "binary": {"vector": "data_words"}, "train": {"threads": 1}}
 
 
 def run(inputs, index, out, model="SVM_KNN", params=PARAMS, seeds=2, workers=1):

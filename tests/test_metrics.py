@@ -71,11 +71,17 @@ def test_empty_and_unknown_words(table):
         metrics.dirsim(["left-right"], ["left"], table)
 
 
-def test_dirsim_looks_up_direction_text():
-    words = metric_words()
-    assert "left and up" in words and vocab.direction_text("left-up") == "left and up"
-    table = WordTable(words=["", "left and up", "left"], vectors=[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], model="h")
-    assert metrics.dirsim(["left-up"], ["left"], table)[0] == pytest.approx(np.sqrt(0.5))
+def test_dirsim_looks_up_direction_text_joined_as_the_table_says():
+    # SPEC §9: the authors' DirSim encodes the direction words joined by a space ("left up")
+    assert "left up" in metric_words() and "left and up" in metric_words("and")
+    vectors = [[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]
+    spaced = WordTable(words=["", "left up", "left"], vectors=vectors, model="h")
+    assert spaced.join == "space"
+    assert metrics.dirsim(["left-up"], ["left"], spaced)[0] == pytest.approx(np.sqrt(0.5))
+    anded = WordTable(words=["", "left and up", "left"], vectors=vectors, model="h", join="and")
+    assert metrics.dirsim(["left-up"], ["left"], anded)[0] == pytest.approx(np.sqrt(0.5))
+    with pytest.raises(KeyError, match="left up"):
+        metrics.dirsim(["left-up"], ["left"], WordTable(words=["", "left and up", "left"], vectors=vectors, model="h"))
 
 
 def test_score_frame(table):

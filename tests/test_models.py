@@ -71,8 +71,10 @@ def test_registry_names_the_five_models() -> None:
 
 @pytest.mark.parametrize("name", NEURAL)
 def test_parameter_count_matches_the_layer_sizes(name: str, table: PhraseTable, study) -> None:
-    p = BINARY_DIM if name.endswith("_B") else SBERT_DIM
     model = build(name, table, epochs=1).fit(*study)
+    # *_B: two slots over the study's sorted word list ("" + its modifiers + its direction texts)
+    words = {"", *(m for m, _ in study[1]), *(vocab.direction_text(d) for _, d in study[1])}
+    p = 2 * len(words) if name.endswith("_B") else SBERT_DIM
 
     def dense(sizes: list[int]) -> int:  # weights + biases, by hand
         return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:]))

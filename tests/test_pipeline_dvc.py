@@ -19,6 +19,7 @@ import yaml
 
 from forcelang import io
 from forcelang.simulate import simulate_study
+from conftest import PACKAGED_ENCODER
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -38,7 +39,8 @@ def repo_copy(tmp_path: Path) -> Path:
         shutil.copy2(REPO / name, copy / name)
     (copy / ".dvc").mkdir()
     shutil.copy2(REPO / ".dvc" / "config", copy / ".dvc" / "config")
-    set_params(copy, {("tracking", "enabled"): False})  # keep MLflow out of this test
+    set_params(copy, {("tracking", "enabled"): False,  # keep MLflow out of this test
+                      ("embed", "sbert_model"): PACKAGED_ENCODER, ("metrics", "sbert_model"): PACKAGED_ENCODER})
     subprocess.run(["git", "init", "-q"], cwd=copy, check=True)
     simulate_study(copy / "data" / "raw", participants=2, seed=0)
     return copy

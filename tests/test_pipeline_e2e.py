@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from forcelang.metrics import METRICS
+from conftest import with_packaged_encoder
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -56,7 +57,7 @@ def project(tmp_path_factory) -> Path:
     trials = pd.concat(pd.read_csv(p / "trials.csv", keep_default_na=False) for p in (root / "data" / "raw").iterdir())
     trials = trials[trials.procedure == "phrase_to_force"]
 
-    params = yaml.safe_load((root / "params.yaml").read_text())
+    params = with_packaged_encoder(yaml.safe_load((root / "params.yaml").read_text()))
     for model in MODELS[1:]:
         params[model]["epochs"] = 3
     params["eval"].update(settings=SETTINGS, workers=1)
@@ -86,6 +87,11 @@ def test_repro_writes_every_output(project):
     assert (reports / "figures" / "ood_direction_FDAcc.png").exists()
     assert (reports / "figures" / "loso_PhraseSim.png").exists()
     assert (reports / "README.md").exists() and (reports / "examples.csv").exists()
+    readme = (reports / "README.md").read_text()
+    # the report names the encoder (MiniLM in tests) and what departs from the authors' code (the tiny epochs)
+    assert "all-MiniLM-L6-v2" in readme and "`DAE_S.epochs: 3` (code: 1024)" in readme
+    cycles = pd.read_csv(reports / "roundtrip.csv")
+    assert len(cycles) == len(MODELS) ** 2 and cycles["phrases"].eq(235).all() and "## Round trip" in readme
     for model in MODELS:
         assert (project / "models" / model / "config.json").exists()
     shown = json.loads(sh("dvc", "metrics", "show", "--json", cwd=project))
@@ -118,9 +124,11 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     changed = set(json.loads(sh("dvc", "status", "--json", cwd=project)))
     dae_s = {f"evaluate_s@{s}-DAE_S" for s in SETTINGS} | {"train@DAE_S"}
-    assert changed == dae_s
+    # the report reads DAE_S.* too: its configuration section names every param that departs from the authors' code
+    assert changed == dae_s | {"report"}
     uri = f"sqlite:///{project / 'mlflow.db'}"
-    assert stages_run(sh("dvc", "repro", cwd=project, env={"MLFLOW_TRACKING_URI": uri})) == dae_s | {"report"}
+    downstream = {"roundtrip", "report"}  # the retrained DAE_S goes through the round trip again
+    assert stages_run(sh("dvc", "repro", cwd=project, env={"MLFLOW_TRACKING_URI": uri})) == dae_s | downstream
 
     from mlflow.tracking import MlflowClient
 
@@ -132,7 +140,7 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     assert len(pipelines) == 1
     pipeline = pipelines[0]
     stage_runs = {r.info.run_name: r for r in runs if kinds[r.info.run_id] == "stage"}
-    assert set(stage_runs) == dae_s | {"report"}
+    assert set(stage_runs) == dae_s | downstream
     assert all(r.data.tags["mlflow.parentRunId"] == pipeline.info.run_id for r in stage_runs.values())
     assert stage_runs["train@DAE_S"].data.params["DAE_S.lr"] == "0.002"
     assert pipeline.data.metrics["in_distribution.DAE_S.PhraseSim"] == pytest.approx(

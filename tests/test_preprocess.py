@@ -53,18 +53,26 @@ def test_irregular_clock_resamples_to_hand_computed_values():
     np.testing.assert_array_equal(out[1:], 0.0)
 
 
-def test_trial_longer_than_duration_is_trimmed():
+def test_trial_longer_than_duration_is_trimmed_strictly_by_default():
     t = np.arange(7.0)  # 0..6 s
     long = resample_trial(t, forces_of([1, 1, 1, 1, 1, 100, 100]), duration=4.0, steps=9)
     short = resample_trial(t[:5], forces_of([1, 1, 1, 1, 1]), duration=4.0, steps=9)
     np.testing.assert_allclose(long, short)
-    # 1 N until the second-to-last kept sample (3 s), then linearly to 0 at the last kept one (4 s).
-    np.testing.assert_allclose(long[0], [1, 1, 1, 1, 1, 1, 1, 0.5, 0])
+    # The authors' `time < 4`: samples 0..3 s kept, the one at 3 s zeroed, a zero appended at 4 s.
+    np.testing.assert_allclose(long[0], [1, 1, 1, 1, 1, 0.5, 0, 0, 0])
+    # inclusive: the sample at exactly 4 s is kept (and zeroed), so 1 N lasts until 3 s.
+    inclusive = resample_trial(t, forces_of([1, 1, 1, 1, 1, 100, 100]), duration=4.0, steps=9, trim="inclusive")
+    np.testing.assert_allclose(inclusive[0], [1, 1, 1, 1, 1, 1, 1, 0.5, 0])
+    with pytest.raises(ValueError, match="preprocess.trim must be one of strict, inclusive"):
+        resample_trial(t, forces_of([1] * 7), trim="loose")
 
 
 def test_zero_end_convention():
     exact_end = resample_trial(np.array([0.0, 2.0, 4.0]), forces_of([2.0, 2.0, 2.0]), duration=4.0, steps=5)
-    np.testing.assert_allclose(exact_end[0], [2, 2, 2, 1, 0])  # the sample at T itself is set to 0, none appended
+    np.testing.assert_allclose(exact_end[0], [2, 1, 0, 0, 0])  # strict: the sample at T dropped, 2 s zeroed
+    inclusive = resample_trial(np.array([0.0, 2.0, 4.0]), forces_of([2.0, 2.0, 2.0]), duration=4.0, steps=5,
+                               trim="inclusive")
+    np.testing.assert_allclose(inclusive[0], [2, 2, 2, 1, 0])  # the sample at T itself is set to 0, none appended
     early_end = resample_trial(np.array([0.0, 1.0, 2.0]), forces_of([2.0, 2.0, 2.0]), duration=4.0, steps=5)
     np.testing.assert_allclose(early_end[0], [2, 2, 0, 0, 0])  # zero at the last sample, zero until T
 
@@ -90,11 +98,11 @@ def test_constant_force_gives_linear_impulse():
     grid = np.linspace(0.0, duration, steps)
     force = resample_trial(grid, forces_of(np.zeros(steps), np.full(steps, c)), duration=duration, steps=steps)
     expected_force = np.full(steps, c)
-    expected_force[-1] = 0.0  # zero end
+    expected_force[-2:] = 0.0  # strict trim drops the sample at T; the last kept one is zeroed, a zero appended
     np.testing.assert_allclose(force[1], expected_force)
     impulse = integrate(force, duration=duration)
-    dt = duration / steps
-    expected = c * dt * np.minimum(np.arange(1, steps + 1), steps - 1)
+    dt = duration / steps  # the authors' 4 / 256
+    expected = c * dt * np.minimum(np.arange(1, steps + 1), steps - 2)
     np.testing.assert_allclose(impulse[1], expected, rtol=1e-12)
     np.testing.assert_array_equal(impulse[[0, 2]], 0.0)
 
@@ -159,7 +167,7 @@ def test_rms_and_none(two_participants):
 
 
 def test_bad_normalization_requests_are_clear(two_participants):
-    with pytest.raises(ValueError, match="max_abs, rms, none"):
+    with pytest.raises(ValueError, match="none, max_abs, rms, dataset_max_abs"):
         participant_scales(two_participants, "minmax")
     with pytest.raises(ValueError, match="no trials of procedures"):
         robot_only = two_participants[two_participants["procedure"] == "force_to_phrase"]
@@ -225,3 +233,11 @@ def test_digitized_data_resamples_to_finite_profiles():
     assert np.isfinite(impulse).all()
     assert np.abs(force).max() <= 1.0 + 1e-6  # max_abs scaling, and resampling never overshoots
     np.testing.assert_array_equal(force[:, :, -1], 0.0)
+
+
+def test_dataset_max_abs_gives_every_participant_the_data_sets_largest_force(two_participants):
+    normalized, stats = normalize(two_participants, procedures=["phrase_to_force"], method="dataset_max_abs")
+    assert stats.to_dict("list") == {
+        "participant": ["a", "b"], "method": ["dataset_max_abs"] * 2, "scale": [10.0, 10.0]}
+    np.testing.assert_array_equal(normalized.loc[0, "fx"], [0.0, -0.4])
+

@@ -40,6 +40,41 @@ def fitted() -> SvmKnn:
     return SvmKnn().fit(*synthetic(72, seed=0))
 
 
+@pytest.fixture(scope="module")
+def phrase_mean() -> SvmKnn:
+    """The project's variant: k-NN over distinct phrases, the rectangle-rule ramp."""
+    return SvmKnn(knn="phrase_mean", ramp="cumulative").fit(*synthetic(72, seed=0))
+
+
+# ---- the authors' SVMKNNModel (SPEC §9), by hand
+THREE = [(("slightly", "up"), (0.0, 0.0, 1.0)), (("greatly", "up"), (0.0, 0.0, 3.0)), (("greatly", "left"), (-2.0, 0.0, 0.0))]
+
+
+def three_trials() -> tuple[np.ndarray, list[tuple[str, str]]]:
+    ramp = np.linspace(0.0, 1.0, STEPS)
+    impulse = np.stack([(np.array(final)[:, None] * ramp).reshape(-1) for _, final in THREE]).astype(np.float32)
+    return impulse, [phrase for phrase, _ in THREE]
+
+
+def test_nearest_trial_over_label_codes_differs_from_the_phrase_mean():
+    # data_words: "" greatly left slightly up -> codes 0..4. ("", "up") = (0, 4) is at distance 3 from
+    # (slightly, up) = (3, 4), 1 from (greatly, up) = (1, 4), sqrt(5) from (greatly, left) = (1, 2): the nearest trial
+    # is (greatly, up), J = (0, 0, 3). In one-hot phrase space both "up" phrases are one word away: their mean, 2.
+    impulse, phrases = three_trials()
+    code = SvmKnn().fit(impulse, phrases)
+    assert code.binary.words == ("", "greatly", "left", "slightly", "up")
+    np.testing.assert_allclose(code.predict_final([("", "up")]), [[0.0, 0.0, 3.0]])
+    mean = SvmKnn(knn="phrase_mean").fit(impulse, phrases)
+    np.testing.assert_allclose(mean.predict_final([("", "up")]), [[0.0, 0.0, 2.0]])
+
+
+def test_default_ramp_is_the_authors_linspace():
+    impulse, phrases = three_trials()
+    profile = SvmKnn().fit(impulse, phrases).phrase_to_force([("greatly", "left")]).reshape(3, STEPS)
+    np.testing.assert_allclose(profile[0], -2.0 * np.arange(STEPS) / (STEPS - 1), rtol=1e-6)  # i / 255
+    np.testing.assert_array_equal(profile[1:], 0.0)
+
+
 def test_translates_both_ways_on_held_out_trials(fitted):
     impulse, phrases = synthetic(60, seed=1)
     predicted = fitted.force_to_phrase(impulse)
@@ -51,26 +86,26 @@ def test_translates_both_ways_on_held_out_trials(fitted):
     assert cosine(final_impulse(forces, STEPS), final_impulse(impulse, STEPS)).mean() > 0.9
 
 
-def test_profile_is_the_straight_line_ending_at_the_training_mean(fitted):
+def test_profile_is_the_straight_line_ending_at_the_training_mean(phrase_mean):
     impulse, phrases = synthetic(72, seed=0)
-    profile = fitted.phrase_to_force([("greatly", "up")]).reshape(3, STEPS)
+    profile = phrase_mean.phrase_to_force([("greatly", "up")]).reshape(3, STEPS)
     mine = np.array([p == ("greatly", "up") for p in phrases])
     np.testing.assert_allclose(profile[:, -1], final_impulse(impulse[mine], STEPS).mean(0), rtol=1e-6)
     np.testing.assert_allclose(profile[:, 0], profile[:, -1] / STEPS, rtol=1e-6)
     np.testing.assert_allclose(np.diff(profile, axis=1), profile[:, -1:] / STEPS * np.ones((1, STEPS - 1)), atol=1e-6)
 
 
-def test_unseen_combination_uses_the_phrases_sharing_a_word(fitted):
+def test_unseen_combination_uses_the_phrases_sharing_a_word(phrase_mean):
     # ("lightly", "up") is unseen; nearest distinct training phrases are ("slightly"|"greatly", "up").
-    profile = fitted.phrase_to_force([("lightly", "up")]).reshape(3, STEPS)
-    expected = (fitted.predict_final([("slightly", "up")]) + fitted.predict_final([("greatly", "up")])) / 2
+    profile = phrase_mean.phrase_to_force([("lightly", "up")]).reshape(3, STEPS)
+    expected = (phrase_mean.predict_final([("slightly", "up")]) + phrase_mean.predict_final([("greatly", "up")])) / 2
     np.testing.assert_allclose(profile[:, -1], expected[0], rtol=1e-6)
 
 
 def test_single_class_slot_is_a_constant():
     impulse, phrases = synthetic(12, seed=2)
     model = SvmKnn().fit(impulse, [("", d) for _, d in phrases])
-    assert model.modifier_ == 0
+    assert model.modifier_ == model.binary.words.index("")
     assert {m for m, _ in model.force_to_phrase(impulse)} == {""}
 
 

@@ -14,6 +14,7 @@ from forcelang import io, vocab
 from forcelang.models import load_model
 from forcelang.models.training import set_threads
 from forcelang.phrases import PhraseTable
+from conftest import with_packaged_encoder
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_models import synthetic_study  # noqa: E402
@@ -45,7 +46,7 @@ def workdir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     PhraseTable(phrases=vocab.MVV_PHRASES, vectors=vectors, model="random-24").save_npz(
         tmp_path / "data/processed/phrase_embeddings.npz"
     )
-    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params = with_packaged_encoder(yaml.safe_load((REPO / "params.yaml").read_text()))
     for name in ("DMLP_B", "DMLP_S", "DAE_B", "DAE_S"):
         params[name]["epochs"] = 3
     params["tracking"]["enabled"] = False

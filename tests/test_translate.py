@@ -25,17 +25,22 @@ from forcelang.preprocess import normalize, profiles
 from forcelang.rawdata import RawDataError, load_raw
 from forcelang.simulate import simulate_study
 from forcelang.translate import ForceLanguage, median_scale
+from conftest import with_packaged_encoder
 
 REPO = Path(__file__).resolve().parents[1]
 #: A tiny configuration of the pipeline's networks: the round trip needs a working model, not the paper's size.
-TINY = {"epochs": 300, "hidden": [128, 64]}
+#: ``slot_sum``: in 300 epochs DAE_B learns the phrases only with the slots' cross-entropies summed; the authors'
+#: ``vector_mean`` divides them by the vector length against a force MSE in N·s (1024 epochs in the paper's runs).
+TINY = {"epochs": 300, "hidden": [128, 64], "ce_scale": "slot_sum"}
 
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory: pytest.TempPathFactory) -> Path:
     set_threads(1)  # as the train stage does
     root = tmp_path_factory.mktemp("project")
-    params = io.load_params(REPO / "params.yaml")
+    params = with_packaged_encoder(io.load_params(REPO / "params.yaml"))
+    # per-participant scaling (a variant): the API's mapping between scaled model units and newtons is under test
+    params["preprocess"]["normalize"] = "max_abs"
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False), encoding="utf-8")
     simulate_study(root / "data" / "raw", participants=3, seed=0)
     table, _ = load_raw(root / "data" / "raw")

@@ -18,7 +18,7 @@ from forcelang.models.dae import DAE_B, DAE_S
 from forcelang.models.dmlp import DMLP_B, DMLP_S
 from forcelang.models.nets import TorchTranslator
 from forcelang.models.svm_knn import SvmKnn
-from forcelang.phrases import PhraseTable
+from forcelang.phrases import BinaryVector, PhraseTable
 
 MODELS: dict[str, type[Translator]] = {
     "SVM_KNN": SvmKnn,
@@ -41,6 +41,7 @@ def make_model(
     params: Mapping[str, Any],
     *,
     phrase_table: PhraseTable | None = None,
+    binary: BinaryVector | None = None,
     seed: int | None = None,
     precision: str | None = None,
 ) -> Translator:
@@ -48,18 +49,27 @@ def make_model(
 
     ``seed`` overrides ``params["seed"]`` (one seed per evaluation split); ``precision`` (``train.precision``:
     ``fp32`` or ``bf16``) overrides ``params.get("precision")`` for the neural models. ``phrase_table`` is required
-    by the ``*_S`` models and ignored by the others.
+    by the ``*_S`` models and ignored by the others; ``binary`` (the data set's binary phrase vector, see
+    :func:`binary_vector`) is used by the binary ones (``SVM_KNN``, ``*_B``), which otherwise build it from their
+    training phrases.
     """
     cls = model_class(name)
     params = dict(params or {})
+    binary = binary if cls.phrase_encoding == "binary" else None
     if not issubclass(cls, TorchTranslator):
-        return cls(**params)
+        return cls(**params, binary=binary)
     if seed is not None:
         params["seed"] = int(seed)
     if precision is not None:
         params["precision"] = precision
     table = phrase_table if cls.phrase_encoding == "sbert" else None
-    return cls.from_params(params, phrase_table=table)
+    return cls.from_params(params, phrase_table=table, binary=binary)
+
+
+def binary_vector(params: Mapping[str, Any], phrases) -> BinaryVector:
+    """The binary phrase vector that ``params["binary"]["vector"]`` names, over the words of ``phrases`` (every
+    trial of the data set, so that a held-out word keeps its slot, as in the authors' code)."""
+    return BinaryVector.for_data(str(params["binary"]["vector"]), phrases)
 
 
 def load_model(path: str | os.PathLike) -> Translator:
@@ -85,4 +95,4 @@ def save_model(model: Translator, path: str | os.PathLike) -> Path:
     return path
 
 
-__all__ = ["MODELS", "Translator", "load_model", "make_model", "model_class", "save_model"]
+__all__ = ["MODELS", "Translator", "binary_vector", "load_model", "make_model", "model_class", "save_model"]

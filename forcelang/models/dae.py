@@ -3,18 +3,21 @@
 Networks (``hidden = [512, 128]``, ``latent_dim = 16``, ReLU between layers, none on the latent or the output)::
 
     E_f: 768 -> 512 -> 128 -> 16        D_f: 16 -> 128 -> 512 -> 768
-    E_p:   P -> 512 -> 128 -> 16        D_p: 16 -> 128 -> 512 -> P      (P = 62 binary, or the SBERT dimension)
+    E_p:   P -> 512 -> 128 -> 16        D_p: 16 -> 128 -> 512 -> P      (P = the binary vector's length, or SBERT's)
 
-Dropout (``dropout``, 0.1) acts on the encoders only: after the ReLU of each hidden encoder layer (the 512 and the
-128 activations of ``E_f`` and ``E_p``), never on the inputs, the latent or the decoders. Force inputs are multiplied
-by ``U(1 - noise, 1 + noise)`` element-wise each epoch; reconstruction and translation targets are the clean inputs.
+Dropout (``dropout``, 0.1) acts after the ReLU of every hidden layer of all four nets (``dropout_nets: all``, the
+authors' ``DualAutoencoderModel``) or of the two encoders only (``dropout_nets: encoders``, SPEC §5's text); never
+on the inputs, the latent or the outputs. Force inputs are multiplied by ``U(1 - noise, 1 + noise)`` element-wise
+each epoch; reconstruction and translation targets are the clean inputs.
 
 Loss per epoch (full batch): ``k_r L_rec + k_z L_con + k_t L_trans`` with
 ``L_rec = mse(x_f, D_f(z_f)) + err(x_p, D_p(z_p))``, ``L_trans = mse(x_f, D_f(z_p)) + err(x_p, D_p(z_f))``,
-``z_f = E_f(x_f)``, ``z_p = E_p(x_p)``; ``err`` is softmax cross-entropy per slot (B) or MSE (S); ``L_con`` is
+``z_f = E_f(x_f)``, ``z_p = E_p(x_p)``; ``err`` is the softmax cross-entropy per slot scaled by ``ce_scale`` (B) or
+MSE (S); ``L_con`` is
 symmetric InfoNCE (``contrastive: infonce``) or the paper's margin form (``contrastive: margin``, see
 ``losses.margin_contrastive`` for its sign). Each decoder runs once per epoch on the stacked ``[z_f; z_p]`` batch
-(reconstruction and translation in one GEMM per layer). Translation: force -> phrase is ``D_p(E_f(x))``,
+(reconstruction and translation in one GEMM per layer; each of the 2n rows draws its own dropout mask, as the two
+separate decoder calls of the authors' code do). Translation: force -> phrase is ``D_p(E_f(x))``,
 phrase -> force is ``D_f(E_p(x))``, without dropout or noise.
 """
 
@@ -30,6 +33,7 @@ from forcelang.models.nets import MLP, TorchTranslator
 from forcelang.vocab import Phrase
 
 CONTRASTIVE = ("infonce", "margin")
+DROPOUT_NETS = ("all", "encoders")
 
 
 class _DAE(TorchTranslator):
@@ -37,6 +41,8 @@ class _DAE(TorchTranslator):
         "hidden": [512, 128],
         "latent_dim": 16,
         "dropout": 0.1,
+        "dropout_nets": "all",
+        "ce_scale": "vector_mean",
         "epochs": 1024,
         "lr": 1e-3,
         "noise": 0.05,
@@ -56,6 +62,10 @@ class _DAE(TorchTranslator):
         super().__init__(**params)
         if self.params["contrastive"] not in CONTRASTIVE:
             raise ValueError(f"{self.name}.contrastive must be one of {CONTRASTIVE}, got {self.params['contrastive']!r}")
+        if self.params["dropout_nets"] not in DROPOUT_NETS:
+            raise ValueError(
+                f"{self.name}.dropout_nets must be one of {DROPOUT_NETS}, got {self.params['dropout_nets']!r}"
+            )
 
     def _build(self, phrase_dim: int) -> torch.nn.Module:
         hidden = [int(h) for h in self.params["hidden"]]
@@ -84,8 +94,12 @@ class _DAE(TorchTranslator):
         x_f, x_p, t_p, codec, n = fit.x_f, fit.x_p, fit.t_p, fit.codec, len(fit.x_f)
         e_f, d_f, e_p, d_p = (fit.nets[k] for k in ("force_encoder", "force_decoder", "phrase_encoder", "phrase_decoder"))
         noise = training.Noise(x_f.shape, float(p["noise"]), fit.gen)
-        drop_f = training.DropoutMasks([(n, h) for h in e_f.hidden_sizes], float(p["dropout"]), fit.gen)
-        drop_p = training.DropoutMasks([(n, h) for h in e_p.hidden_sizes], float(p["dropout"]), fit.gen)
+        rate = float(p["dropout"])
+        drop_f = training.DropoutMasks([(n, h) for h in e_f.hidden_sizes], rate, fit.gen)
+        drop_p = training.DropoutMasks([(n, h) for h in e_p.hidden_sizes], rate, fit.gen)
+        decoder_rate = rate if p["dropout_nets"] == "all" else 0.0
+        drop_df = training.DropoutMasks([(2 * n, h) for h in d_f.hidden_sizes], decoder_rate, fit.gen)
+        drop_dp = training.DropoutMasks([(2 * n, h) for h in d_p.hidden_sizes], decoder_rate, fit.gen)
         k_r, k_z, k_t = float(p["k_r"]), float(p["k_z"]), float(p["k_t"])
 
         # Each decoder runs once on the stacked batch [z_f; z_p] (resp. [z_p; z_f]): rows :n reconstruct, rows n:
@@ -97,8 +111,8 @@ class _DAE(TorchTranslator):
         def epoch_loss() -> torch.Tensor:
             z_f = e_f(noise(x_f), drop_f.draw())
             z_p = e_p(x_p, drop_p.draw())
-            out_f = d_f(torch.cat([z_f, z_p])).float()  # bf16 autocast outputs are cast back for the losses
-            out_p = d_p(torch.cat([z_p, z_f])).float()
+            out_f = d_f(torch.cat([z_f, z_p]), drop_df.draw()).float()  # bf16 autocast outputs back to fp32
+            out_p = d_p(torch.cat([z_p, z_f]), drop_dp.draw()).float()
             l_con = k_z * self._contrastive(z_f.float(), z_p.float())
             if joint:
                 return k_r * 2.0 * (losses.mse(out_f, x_f2) + codec.error(out_p, t_p2)) + l_con
@@ -124,7 +138,7 @@ class _DAE(TorchTranslator):
 
 
 class DAE_B(_DAE):
-    """Dual autoencoder on the 62-d binary phrase vector."""
+    """Dual autoencoder on the binary phrase vector."""
 
     name = "DAE_B"
     phrase_encoding = "binary"

@@ -1,14 +1,15 @@
 """DMLP_B and DMLP_S (SPEC §5): two independent MLPs, one per translation direction, with no shared latent.
 
-Networks (``hidden = [512, 128]``, ReLU between layers, none on the output)::
+Networks (``hidden = [512, 128]``, none on the output), as the authors' ``MLPModel``::
 
-    force -> phrase: 768 -> 512 -> 128 -> P        phrase -> force: P -> 512 -> 128 -> 768
+    force -> phrase: 768 -> 512 -> 128 -> P    SiLU (``activation_force_to_phrase``), dropout ``dropout_force_to_phrase`` (0)
+    phrase -> force: P -> 512 -> 128 -> 768    ReLU, dropout ``dropout_phrase_to_force`` (0.1) after each hidden layer
 
-``P`` = 62 (binary; outputs are per-slot logits, loss softmax cross-entropy per slot) or the SBERT dimension (loss
-MSE). The force -> phrase net sees force inputs multiplied by ``U(1 - noise, 1 + noise)`` each epoch; the
-phrase -> force net is scored by MSE against the clean profile. ``dropout`` (0 in the paper's setting) would act
-after each hidden ReLU. Both nets train in one loop on the sum of their losses, which is the same as training them
-apart: they share no parameter and Adam's update is per parameter.
+``P`` = the binary vector's length (outputs are per-slot logits, loss the softmax cross-entropy scaled by
+``ce_scale``) or the SBERT dimension (loss MSE). The force -> phrase net sees force inputs multiplied by
+``U(1 - noise, 1 + noise)`` each epoch; the phrase -> force net is scored by MSE against the clean profile. Both nets
+train in one loop on the sum of their losses, which is the same as training them apart: they share no parameter and
+Adam's update is per parameter.
 """
 
 from __future__ import annotations
@@ -26,7 +27,10 @@ from forcelang.vocab import Phrase
 class _DMLP(TorchTranslator):
     DEFAULTS = {
         "hidden": [512, 128],
-        "dropout": 0.0,
+        "activation_force_to_phrase": "silu",
+        "dropout_force_to_phrase": 0.0,
+        "dropout_phrase_to_force": 0.1,
+        "ce_scale": "vector_mean",
         "epochs": 1024,
         "lr": 1e-3,
         "noise": 0.05,
@@ -38,7 +42,9 @@ class _DMLP(TorchTranslator):
         hidden = [int(h) for h in self.params["hidden"]]
         return torch.nn.ModuleDict(
             {
-                "force_to_phrase": MLP([base.FORCE_DIM, *hidden, phrase_dim]),
+                "force_to_phrase": MLP(
+                    [base.FORCE_DIM, *hidden, phrase_dim], activation=str(self.params["activation_force_to_phrase"])
+                ),
                 "phrase_to_force": MLP([phrase_dim, *hidden, base.FORCE_DIM]),
             }
         )
@@ -49,8 +55,8 @@ class _DMLP(TorchTranslator):
         x_f, x_p, t_p, codec, n = fit.x_f, fit.x_p, fit.t_p, fit.codec, len(fit.x_f)
         f2p, p2f = fit.nets["force_to_phrase"], fit.nets["phrase_to_force"]
         noise = training.Noise(x_f.shape, float(p["noise"]), fit.gen)
-        drop_f = training.DropoutMasks([(n, h) for h in f2p.hidden_sizes], float(p["dropout"]), fit.gen)
-        drop_p = training.DropoutMasks([(n, h) for h in p2f.hidden_sizes], float(p["dropout"]), fit.gen)
+        drop_f = training.DropoutMasks([(n, h) for h in f2p.hidden_sizes], float(p["dropout_force_to_phrase"]), fit.gen)
+        drop_p = training.DropoutMasks([(n, h) for h in p2f.hidden_sizes], float(p["dropout_phrase_to_force"]), fit.gen)
 
         def epoch_loss() -> torch.Tensor:
             phrase_out = f2p(noise(x_f), drop_f.draw()).float()
@@ -71,7 +77,7 @@ class _DMLP(TorchTranslator):
 
 
 class DMLP_B(_DMLP):
-    """Direct MLPs on the 62-d binary phrase vector."""
+    """Direct MLPs on the binary phrase vector."""
 
     name = "DMLP_B"
     phrase_encoding = "binary"

@@ -10,7 +10,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from forcelang.phrases import SLOT
+#: How the binary phrase cross-entropy is scaled (``ce_scale``): ``vector_mean`` = the authors' code, minus the mean
+#: of ``Y log(softmax + 1e-9)`` over all n x (2 x words) entries, i.e. the slots' cross-entropies summed and divided
+#: by the vector length; ``slot_sum`` = the two slots' cross-entropies summed (each a mean over the n trials).
+PHRASE_CE_SCALES: tuple[str, ...] = ("vector_mean", "slot_sum")
 
 
 def mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -19,15 +22,28 @@ def mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def slot_cross_entropy(logits: torch.Tensor, slot_targets: torch.Tensor) -> torch.Tensor:
-    """Softmax cross-entropy of each 31-word slot of the binary phrase vector, summed over the two slots.
+    """Softmax cross-entropy of each slot of the binary phrase vector, summed over the two slots (``slot_sum``).
 
-    ``logits`` ``(n, 62)``; ``slot_targets`` int64 ``(n, 2)`` = (modifier index, direction index) within each slot
-    (``phrases.slot_targets``). The softmax runs over all 31 entries of a slot (the decoder's argmax is then
-    restricted to the slot's valid words). Each slot's cross-entropy is averaged over the n trials.
+    ``logits`` ``(n, 2 * W)``; ``slot_targets`` int64 ``(n, 2)`` = the word index within each W-word slot
+    (``BinaryVector.codes``). The softmax runs over all W entries of a slot. Each slot's cross-entropy is averaged
+    over the n trials.
     """
     n = logits.shape[0]
-    # (n, 62) -> (2n, 31): both slots in one call; the mean over 2n rows times 2 is the sum of the two slot means.
-    return 2.0 * F.cross_entropy(logits.reshape(2 * n, SLOT), slot_targets.reshape(2 * n))
+    # (n, 2W) -> (2n, W): both slots in one call; the mean over 2n rows times 2 is the sum of the two slot means.
+    return 2.0 * F.cross_entropy(logits.reshape(2 * n, -1), slot_targets.reshape(2 * n))
+
+
+def phrase_cross_entropy(logits: torch.Tensor, slot_targets: torch.Tensor) -> torch.Tensor:
+    """The authors' phrase loss (``vector_mean``): softmax per slot, then ``-mean(Y * log(p + 1e-9))`` over all
+    ``n x 2W`` entries of the one-hot target ``Y`` -- the slots' cross-entropies summed and divided by ``2W``.
+
+    Same inputs as :func:`slot_cross_entropy`. Only the target entries of ``Y`` are non-zero, so the mean is taken
+    over a gather of them rather than a dense product.
+    """
+    n, dim = logits.shape
+    probs = F.softmax(logits.reshape(n, 2, dim // 2), dim=-1)
+    picked = probs.gather(2, slot_targets.reshape(n, 2, 1))
+    return -torch.log(picked + 1e-9).sum() / (n * dim)
 
 
 def margin_contrastive(

@@ -1,10 +1,10 @@
-"""Building blocks of the four neural translators: the ReLU MLP, the two phrase codecs, and the torch model base.
+"""Building blocks of the four neural translators: the MLP, the two phrase codecs, and the torch model base.
 
 Where it sits: ``dmlp.py`` and ``dae.py`` assemble their networks from :class:`MLP`, encode/decode phrases through a
 :class:`PhraseCodec` (binary one-hot for ``*_B``, SBERT vectors from a ``PhraseTable`` for ``*_S``), and inherit
 params handling, ``save`` and ``load`` from :class:`TorchTranslator`. Saved state is plain files: ``weights.safetensors``
-(the torch state dict), ``config.json``, and for ``*_S`` the phrase table as ``phrase_table.npz`` so a loaded model
-decodes without SBERT.
+(the torch state dict), ``config.json`` (for ``*_B`` with the binary vector's word list), and for ``*_S`` the phrase
+table as ``phrase_table.npz`` so a loaded model decodes without SBERT.
 """
 
 from __future__ import annotations
@@ -30,16 +30,24 @@ from forcelang.vocab import Phrase
 WEIGHTS_FILE = "weights.safetensors"
 
 
+ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {"relu": F.relu, "silu": F.silu}
+
+
 class MLP(torch.nn.Module):
-    """Linear layers ``sizes[0] -> ... -> sizes[-1]`` with ReLU after every layer but the last.
+    """Linear layers ``sizes[0] -> ... -> sizes[-1]`` with ``activation`` (ReLU or SiLU) after every layer but the
+    last.
 
     ``masks`` (one per hidden layer, shapes ``(n, sizes[i + 1])``) multiply the hidden activations after their
-    ReLU: that is where dropout acts.
+    activation: that is where dropout acts (``nn.Sequential(Linear, ReLU, Dropout, ...)`` in the authors' code).
     """
 
-    def __init__(self, sizes: Sequence[int]) -> None:
+    def __init__(self, sizes: Sequence[int], activation: str = "relu") -> None:
         super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {activation!r}")
         self.sizes = tuple(int(s) for s in sizes)
+        self.activation = activation
+        self._act = ACTIVATIONS[activation]
         # skip_init: the weights are drawn by reset() from the fit's own generator, not the global RNG.
         self.layers = torch.nn.ModuleList(
             torch.nn.utils.skip_init(torch.nn.Linear, a, b) for a, b in pairwise(self.sizes)
@@ -62,7 +70,7 @@ class MLP(torch.nn.Module):
         for i, layer in enumerate(self.layers):
             x = F.linear(x, layer.weight, layer.bias)
             if i < last:
-                x = F.relu(x)
+                x = self._act(x)
                 if masks is not None:
                     x = x * masks[i]
         return x
@@ -97,22 +105,33 @@ class PhraseCodec(abc.ABC):
 
 
 class BinaryCodec(PhraseCodec):
-    """62-d one-hot phrase vector; outputs are per-slot logits scored by softmax cross-entropy."""
+    """The binary phrase vector (:class:`forcelang.phrases.BinaryVector`); outputs are per-slot logits scored by
+    softmax cross-entropy, scaled as ``ce_scale`` says (``losses.PHRASE_CE_SCALES``)."""
 
-    dim = ph.BINARY_DIM
+    def __init__(self, vector: ph.BinaryVector, ce_scale: str) -> None:
+        if ce_scale not in losses.PHRASE_CE_SCALES:
+            raise ValueError(f"ce_scale must be one of {', '.join(losses.PHRASE_CE_SCALES)}, got {ce_scale!r}")
+        self.vector = vector
+        self.ce_scale = ce_scale
+        self.dim = vector.dim
 
     def encode(self, phrases: Sequence[Phrase]) -> torch.Tensor:
-        return torch.from_numpy(ph.binary_encode(phrases))
+        return torch.from_numpy(self.vector.encode(phrases))
 
     def targets(self, phrases: Sequence[Phrase]) -> torch.Tensor:
-        mods, dirs = ph.slot_targets(phrases)
-        return torch.from_numpy(np.stack([mods, dirs], axis=1))
+        codes = self.vector.codes(phrases)
+        if (codes < 0).any():
+            i = int(np.flatnonzero((codes < 0).any(axis=1))[0])
+            raise ValueError(f"training phrase {i} {tuple(phrases[i])!r} has a word outside the binary vector's list")
+        return torch.from_numpy(codes)
 
     def error(self, output: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        if self.ce_scale == "vector_mean":
+            return losses.phrase_cross_entropy(output, targets)
         return losses.slot_cross_entropy(output, targets)
 
     def decode(self, output: np.ndarray) -> list[Phrase]:
-        return ph.binary_decode(output)
+        return self.vector.decode(output)
 
 
 class SbertCodec(PhraseCodec):
@@ -134,7 +153,7 @@ class SbertCodec(PhraseCodec):
         if inside:
             out[inside] = self.table.vectors_for([phrases[i] for i in inside])
         if outside:
-            out[outside] = self.table.vectors_for_texts([vocab.phrase_text(*phrases[i]) for i in outside])
+            out[outside] = self.table.vectors_for_texts([self.table.text(phrases[i]) for i in outside])
         return torch.from_numpy(out)
 
     def targets(self, phrases: Sequence[Phrase]) -> torch.Tensor:
@@ -166,12 +185,16 @@ class TorchTranslator(base.Translator):
     #: params.yaml keys of this model and their defaults (SPEC §5); ``lambda`` is spelled ``lambda_`` in Python.
     DEFAULTS: ClassVar[Mapping[str, Any]]
 
-    def __init__(self, *, phrase_table: ph.PhraseTable | None = None, **params: Any) -> None:
+    def __init__(
+        self, *, phrase_table: ph.PhraseTable | None = None, binary: ph.BinaryVector | None = None, **params: Any
+    ) -> None:
         unknown = sorted(set(params) - set(self.DEFAULTS))
         if unknown:
             raise TypeError(f"{self.name}: unknown params {unknown}; expected some of {sorted(self.DEFAULTS)}")
         self.params = {**self.DEFAULTS, **params}
         self.phrase_table = phrase_table
+        #: The ``*_B`` models' phrase vector; None until fit (then the training phrases' ``data_words``).
+        self.binary = binary
         if self.phrase_encoding == "sbert" and phrase_table is None:
             raise ValueError(
                 f"{self.name} needs a PhraseTable (data/processed/phrase_embeddings.npz from the embed stage)"
@@ -179,15 +202,21 @@ class TorchTranslator(base.Translator):
 
     @classmethod
     def from_params(
-        cls, params: Mapping[str, Any], *, phrase_table: ph.PhraseTable | None = None
+        cls,
+        params: Mapping[str, Any],
+        *,
+        phrase_table: ph.PhraseTable | None = None,
+        binary: ph.BinaryVector | None = None,
     ) -> "TorchTranslator":
         """Build from a ``params.yaml`` section (keys as in the YAML, ``lambda`` included)."""
         kwargs = {("lambda_" if k == "lambda" else k): v for k, v in params.items()}
-        return cls(phrase_table=phrase_table, **kwargs)
+        return cls(phrase_table=phrase_table, binary=binary, **kwargs)
 
     # ---- pieces subclasses use
     def _codec(self) -> PhraseCodec:
-        return SbertCodec(self.phrase_table) if self.phrase_encoding == "sbert" else BinaryCodec()
+        if self.phrase_encoding == "sbert":
+            return SbertCodec(self.phrase_table)
+        return BinaryCodec(self.binary, self.params["ce_scale"])
 
     @abc.abstractmethod
     def _build(self, phrase_dim: int) -> torch.nn.Module:
@@ -196,6 +225,8 @@ class TorchTranslator(base.Translator):
     def _fit_inputs(self, impulse: np.ndarray, phrases: Sequence[Phrase]) -> "FitInputs":
         """Checked training pairs as tensors, the phrase codec, the fit's generator and freshly initialised nets."""
         impulse, phrases = base.check_pairs(impulse, phrases)
+        if self.phrase_encoding == "binary" and self.binary is None:
+            self.binary = ph.BinaryVector.for_data("data_words", phrases)
         codec = self._codec()
         gen = training.generator(self.params["seed"])
         nets = self._build(codec.dim)
@@ -239,6 +270,8 @@ class TorchTranslator(base.Translator):
             config["final_loss"] = self.loss_
         if self.phrase_table is not None:
             config["phrase_model"] = self.phrase_table.model
+        if self.binary is not None:
+            config["binary"] = self.binary.config
         return config
 
     def save(self, path: str | os.PathLike) -> None:
@@ -261,7 +294,10 @@ class TorchTranslator(base.Translator):
             if not table_file.is_file():
                 raise FileNotFoundError(f"{table_file}: missing (an {cls.name} folder keeps its phrase table)")
             table = ph.PhraseTable.from_npz(table_file)
-        model = cls.from_params(config["params"], phrase_table=table)
+        binary = ph.BinaryVector.from_config(config["binary"]) if "binary" in config else None
+        if cls.phrase_encoding == "binary" and binary is None:
+            raise ValueError(f"{path / base.CONFIG_FILE}: a {cls.name} config must hold its binary vector ('binary')")
+        model = cls.from_params(config["params"], phrase_table=table, binary=binary)
         nets = model._build(int(config["dims"]["phrase"]))
         nets.load_state_dict(load_file(str(path / WEIGHTS_FILE)))
         nets.eval()

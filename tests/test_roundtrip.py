@@ -1,0 +1,56 @@
+"""The round-trip table (phrase -> force by one model, back to a phrase by another) and its report section."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from forcelang import io, vocab
+from forcelang.models import make_model
+from forcelang.report import configuration, readme
+from forcelang.roundtrip import COLUMNS, cycle_table, markdown
+
+REPO = Path(__file__).resolve().parents[1]
+DIRECTIONS = ["left", "right", "up", "down", "forward", "backward"]
+
+
+def study(n: int = 72, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    ramp = np.linspace(0.0, 1.0, 256)
+    impulse, phrases = [], []
+    for i in range(n):
+        direction, modifier = DIRECTIONS[i % 6], ("slightly", "greatly")[(i // 6) % 2]
+        final = vocab.direction_vector(direction) * (0.5 if modifier == "slightly" else 2.0) * rng.uniform(0.9, 1.1)
+        impulse.append((final[:, None] * ramp).reshape(-1))
+        phrases.append((modifier, direction))
+    return np.asarray(impulse, dtype=np.float32), phrases
+
+
+def test_cycle_table_counts_the_phrases_that_come_back():
+    impulse, phrases = study()
+    models = {"SVM_KNN": make_model("SVM_KNN", {}).fit(impulse, phrases),
+              "DMLP_B": make_model("DMLP_B", {"epochs": 2, "hidden": [8], "seed": 0}).fit(impulse, phrases)}
+    distinct = sorted(set(phrases))
+    table = cycle_table(models, distinct)
+    assert list(table.columns) == COLUMNS and len(table) == 4
+    assert set(zip(table.translator, table.describer)) == {(a, b) for a in models for b in models}
+    svm = table[(table.translator == "SVM_KNN") & (table.describer == "SVM_KNN")].iloc[0]
+    # the nearest training trial's J(T), read back by the SVCs trained on those J(T): every phrase comes back
+    assert (svm.phrases, svm.modifier_back, svm.direction_back, svm.phrase_back) == (12, 1.0, 1.0, 1.0)
+    assert ((table.phrase_back <= table.modifier_back) & (table.phrase_back <= table.direction_back)).all()
+    text = markdown(table)
+    assert "| SVM_KNN | **1.00** |" in text and text.count("**") == 4
+
+
+def test_report_states_the_configuration_and_the_round_trip():
+    params = io.load_params(REPO / "params.yaml")
+    encoders = {"phrase": "mpnet (test)", "metric": "mpnet (test)"}
+    assert "this is the paper's configuration" in "\n".join(configuration(params, encoders))
+    params["SVM_KNN"]["knn"] = "phrase_mean"
+    lines = "\n".join(configuration(params, encoders))
+    assert "`SVM_KNN.knn: phrase_mean` (code: nearest_trials)" in lines and "mpnet (test)" in lines
+    cycles = pd.DataFrame([("A", "A", 235, 1.0, 0.5, 0.5)], columns=COLUMNS)
+    text = readme({}, pd.DataFrame(), {}, {}, config=configuration(params, encoders), cycles=cycles)
+    assert "## Configuration" in text and "## Round trip" in text and "| A | **0.50** |" in text
