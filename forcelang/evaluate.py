@@ -237,7 +237,7 @@ def evaluate_setting(
         # Over every trial of the data set (the authors' code builds its word list before splitting).
         index = pd.read_parquet(inputs.index, columns=["modifier", "direction"])
         phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
-        binary = BinaryVector.for_data(str(params["binary"]["vector"]), phrases).config
+        binary = BinaryVector.from_params(params, phrases).config
     threads = int(train_params.get("threads", 1))
     hashes = inputs.hashes()
     stems = [checkpoint_stem(s["name"]) for s in splits]

@@ -87,6 +87,11 @@ class BinaryVector:
         return cls(kind, tuple(sorted(words)))
 
     @classmethod
+    def from_params(cls, params: Mapping[str, Any], phrases: Sequence[Phrase]) -> "BinaryVector":
+        """The vector ``params["binary"]["vector"]`` names, over the words of ``phrases`` (see :meth:`for_data`)."""
+        return cls.for_data(str(params["binary"]["vector"]), phrases)
+
+    @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> "BinaryVector":
         return cls(str(config["kind"]), tuple(str(w) for w in config["words"]))
 
@@ -120,6 +125,14 @@ class BinaryVector:
         for i, phrase in enumerate(phrases):
             out[i] = [index.get(w, -1) for w in self._slot_words(tuple(phrase))]
         return out
+
+    def training_codes(self, phrases: Sequence[Phrase]) -> np.ndarray:
+        """:meth:`codes` of training phrases, which must all be in the list (``ValueError`` naming the first not)."""
+        codes = self.codes(phrases)
+        if (codes < 0).any():
+            i = int(np.flatnonzero((codes < 0).any(axis=1))[0])
+            raise ValueError(f"training phrase {i} {tuple(phrases[i])!r} has a word outside the binary vector's list")
+        return codes
 
     def encode(self, phrases: Sequence[Phrase]) -> np.ndarray:
         """One-hot float32 (n, :attr:`dim`)."""

@@ -69,7 +69,7 @@ def make_model(
 def binary_vector(params: Mapping[str, Any], phrases) -> BinaryVector:
     """The binary phrase vector that ``params["binary"]["vector"]`` names, over the words of ``phrases`` (every
     trial of the data set, so that a held-out word keeps its slot, as in the authors' code)."""
-    return BinaryVector.for_data(str(params["binary"]["vector"]), phrases)
+    return BinaryVector.from_params(params, phrases)
 
 
 def load_model(path: str | os.PathLike) -> Translator:

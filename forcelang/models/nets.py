@@ -119,11 +119,7 @@ class BinaryCodec(PhraseCodec):
         return torch.from_numpy(self.vector.encode(phrases))
 
     def targets(self, phrases: Sequence[Phrase]) -> torch.Tensor:
-        codes = self.vector.codes(phrases)
-        if (codes < 0).any():
-            i = int(np.flatnonzero((codes < 0).any(axis=1))[0])
-            raise ValueError(f"training phrase {i} {tuple(phrases[i])!r} has a word outside the binary vector's list")
-        return torch.from_numpy(codes)
+        return torch.from_numpy(self.vector.training_codes(phrases))
 
     def error(self, output: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         if self.ce_scale == "vector_mean":

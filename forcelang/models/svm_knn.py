@@ -142,10 +142,7 @@ class SvmKnn(Translator):
             )
         if self.binary is None:
             self.binary = BinaryVector.for_data("data_words", phrases)
-        codes = self.binary.codes(phrases)
-        if (codes < 0).any():
-            i = int(np.flatnonzero((codes < 0).any(axis=1))[0])
-            raise ValueError(f"fit: phrase {i} {phrases[i]!r} has a word outside the binary vector's list")
+        codes = self.binary.training_codes(phrases)
         self.modifier_ = _fit_slot(x, codes[:, 0], C=self.C, gamma=self.gamma)
         self.direction_ = _fit_slot(x, codes[:, 1], C=self.C, gamma=self.gamma)
         if self.knn == "nearest_trials":
