@@ -1,42 +1,44 @@
 # raw -> ingest -> normalize -> resample -> embed -> splits -> evaluate@(setting, model) -> report
-#                                                    \-> train@model -> models/ -> translate / describe
-# Each stage lists exactly the code, data and params it reads, so DVC reruns only what a change touches.
+#                                                    \-> train@model -> models/ -> roundtrip -> report, translate / describe
+# Each stage lists exactly the code, data and params it reads, so DVC reruns only what a change touches. Every path
+# comes from params.yaml's `paths` (the stages read the same keys), every model from its `models`: the `_b` and `_s`
+# matrices are the binary and SBERT models, which differ in one input (the SBERT phrase table).
 stages:
   ingest:
     cmd: python -m stages.ingest
     deps:
       - ${data.raw_dir}
       - stages/ingest.py
-      - forcelang/rawdata.py
+      - forcelang/rawdata
       - forcelang/schemas.py
       - forcelang/vocab.py
     params:
       - data.raw_dir
       - data.on_invalid
     outs:
-      - data/interim/trials.parquet
-      - reports/ingest_issues.csv:
+      - ${paths.trials}
+      - ${paths.ingest_issues}:
           cache: false
 
   normalize:
     cmd: python -m stages.normalize
     deps:
-      - data/interim/trials.parquet
+      - ${paths.trials}
       - stages/normalize.py
       - forcelang/preprocess.py
     params:
       - data.procedures
       - preprocess.normalize
     outs:
-      - data/interim/normalized.parquet
-      - data/interim/norm_stats.csv:
+      - ${paths.normalized}
+      - ${paths.norm_stats}:
           cache: false
 
   resample:
     cmd: python -m stages.resample
     deps:
-      - data/interim/normalized.parquet
-      - data/interim/norm_stats.csv
+      - ${paths.normalized}
+      - ${paths.norm_stats}
       - stages/resample.py
       - forcelang/preprocess.py
     params:
@@ -44,13 +46,13 @@ stages:
       - preprocess.steps
       - preprocess.trim
     outs:
-      - data/processed/profiles.npz
-      - data/processed/index.parquet
+      - ${paths.profiles}
+      - ${paths.index}
 
   embed:
     cmd: python -m stages.embed
     deps:
-      - data/processed/index.parquet
+      - ${paths.index}
       - stages/embed.py
       - forcelang/phrases.py
       - forcelang/sbert.py
@@ -60,7 +62,7 @@ stages:
       - embed.direction_join
       - embed.batch_size
     outs:
-      - data/processed/phrase_embeddings.npz
+      - ${paths.phrase_embeddings}
 
   embed_words:
     cmd: python -m stages.embed_words
@@ -73,14 +75,14 @@ stages:
       - metrics.sbert_model
       - metrics.direction_join
     outs:
-      - data/processed/word_embeddings.npz
+      - ${paths.word_embeddings}
 
   splits:
     matrix:
       setting: ${eval.settings}
     cmd: python -m stages.splits ${item.setting}
     deps:
-      - data/processed/index.parquet
+      - ${paths.index}
       - stages/splits.py
       - forcelang/splits.py
       - forcelang/vocab.py
@@ -88,84 +90,128 @@ stages:
       - eval.seed
       - eval.${item.setting}
     outs:
-      - data/processed/splits/${item.setting}.json
+      - ${paths.splits}/${item.setting}.json
 
-  # Binary-phrase models: do not read the SBERT phrase embeddings, so changing embed.sbert_model leaves them be.
+  # Binary-phrase models: they do not read the SBERT phrase table, so changing embed.sbert_model leaves them be.
   evaluate_b:
     matrix:
       setting: ${eval.settings}
-      model: [SVM_KNN, DMLP_B, DAE_B]
+      model: ${models.binary}
     cmd: python -m stages.evaluate ${item.setting} ${item.model}
     deps:
-      - data/processed/profiles.npz
-      - data/processed/index.parquet
-      - data/processed/splits/${item.setting}.json
-      - data/processed/word_embeddings.npz
+      - ${paths.profiles}
+      - ${paths.index}
+      - ${paths.splits}/${item.setting}.json
+      - ${paths.word_embeddings}
       - stages/evaluate.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
       - forcelang/models
       - forcelang/phrases.py
+      - forcelang/preprocess.py
       - forcelang/vocab.py
     params:
       - ${item.model}
+      - models.binary.${item.model}
       - binary
       - train.threads
       - train.precision
     outs:
-      - reports/eval/${item.setting}/${item.model}:
+      - ${paths.eval}/${item.setting}/${item.model}:
           persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
 
   evaluate_s:
     matrix:
       setting: ${eval.settings}
-      model: [DMLP_S, DAE_S]
+      model: ${models.sbert}
     cmd: python -m stages.evaluate ${item.setting} ${item.model}
     deps:
-      - data/processed/profiles.npz
-      - data/processed/index.parquet
-      - data/processed/splits/${item.setting}.json
-      - data/processed/word_embeddings.npz
-      - data/processed/phrase_embeddings.npz
+      - ${paths.profiles}
+      - ${paths.index}
+      - ${paths.splits}/${item.setting}.json
+      - ${paths.word_embeddings}
+      - ${paths.phrase_embeddings}
       - stages/evaluate.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
       - forcelang/models
       - forcelang/phrases.py
+      - forcelang/preprocess.py
       - forcelang/vocab.py
     params:
       - ${item.model}
+      - models.sbert.${item.model}
       - train.threads
       - train.precision
     outs:
-      - reports/eval/${item.setting}/${item.model}:
+      - ${paths.eval}/${item.setting}/${item.model}:
           persist: true
+
+  train_b:
+    matrix:
+      model: ${models.binary}
+    cmd: python -m stages.train ${item.model}
+    deps:
+      - ${paths.profiles}
+      - ${paths.index}
+      - stages/train.py
+      - forcelang/models
+      - forcelang/phrases.py
+      - forcelang/preprocess.py
+    params:
+      - ${item.model}
+      - models.binary.${item.model}
+      - binary
+      - train.threads
+      - train.precision
+    outs:
+      - ${paths.models}/${item.model}
+
+  train_s:
+    matrix:
+      model: ${models.sbert}
+    cmd: python -m stages.train ${item.model}
+    deps:
+      - ${paths.profiles}
+      - ${paths.index}
+      - ${paths.phrase_embeddings}
+      - stages/train.py
+      - forcelang/models
+      - forcelang/phrases.py
+      - forcelang/preprocess.py
+    params:
+      - ${item.model}
+      - models.sbert.${item.model}
+      - train.threads
+      - train.precision
+    outs:
+      - ${paths.models}/${item.model}
 
   # Every MVV phrase through each trained model to force and back through each model to a phrase.
   roundtrip:
     cmd: python -m stages.roundtrip
     deps:
-      - models
+      - ${paths.models}
       - stages/roundtrip.py
       - forcelang/roundtrip.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/vocab.py
     params:
-      - eval.models
+      - models
     outs:
-      - reports/roundtrip.csv:
+      - ${paths.roundtrip}:
           cache: false
 
   report:
     cmd: python -m stages.report
     deps:
-      - reports/eval
-      - reports/roundtrip.csv
-      - data/processed/index.parquet
-      - data/processed/profiles.npz
-      - data/processed/phrase_embeddings.npz
-      - data/processed/word_embeddings.npz
+      - ${paths.eval}
+      - ${paths.roundtrip}
+      - ${paths.index}
+      - ${paths.profiles}
+      - ${paths.phrase_embeddings}
+      - ${paths.word_embeddings}
       - stages/report.py
       - forcelang/report.py
       - forcelang/roundtrip.py
@@ -173,53 +219,21 @@ stages:
       - forcelang/metrics.py
       - forcelang/preprocess.py
       - forcelang/vocab.py
-    params:   # the evaluations already depend on the rest; these are what the configuration section prints
-      - eval.settings
-      - eval.models
-      - translate.smooth
-      - data
-      - preprocess
-      - embed.direction_join
-      - metrics.direction_join
-      - binary
-      - SVM_KNN
-      - DMLP_B
-      - DMLP_S
-      - DAE_B
-      - DAE_S
-      - train.precision
+    params:   # the whole file: the configuration section names every param that departs from the authors' code
+      - params.yaml:
     outs:
-      - reports/results.parquet:
+      - ${paths.report}/results.parquet:
           cache: false
-      - reports/figures:
+      - ${paths.report}/figures:
           cache: false
-      - reports/examples.csv:
+      - ${paths.report}/examples.csv:
           cache: false
-      - reports/README.md:
+      - ${paths.report}/README.md:
           cache: false
     metrics:
-      - reports/metrics.json:
+      - ${paths.report}/metrics.json:
           cache: false
-
-  train:
-    matrix:
-      model: [SVM_KNN, DMLP_B, DMLP_S, DAE_B, DAE_S]
-    cmd: python -m stages.train ${item.model}
-    deps:
-      - data/processed/profiles.npz
-      - data/processed/index.parquet
-      - data/processed/phrase_embeddings.npz
-      - stages/train.py
-      - forcelang/models
-      - forcelang/phrases.py
-    params:
-      - ${item.model}
-      - binary
-      - train.threads
-      - train.precision
-    outs:
-      - models/${item.model}
 
 # Every figure of the report stage (heatmaps per setting and per held-out word, example translations).
 plots:
-  - reports/figures
+  - ${paths.report}/figures

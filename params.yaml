@@ -26,7 +26,14 @@ metrics:
 binary:
   vector: data_words             # data_words: 2 slots one-hot over the data's sorted word list (authors' code) | mvv62: SPEC §4's fixed 62-d vector
 
-# ---- models (SPEC §5); every hyperparameter of a model lives under its name ----
+# ---- models (SPEC §5) ----
+# Every translator, declared once as NAME: architecture (forcelang/models/<architecture>.py) under its phrase encoding.
+# dvc.yaml's train / evaluate matrices, the round trip and the report all derive from this list; the NAME section
+# below holds every hyperparameter of the model (docs/architecture.md: "Adding a model").
+models:
+  binary: {SVM_KNN: svm_knn, DMLP_B: dmlp, DAE_B: dae}   # the binary phrase vector (section `binary`)
+  sbert: {DMLP_S: dmlp, DAE_S: dae}                      # SBERT vectors of the embed stage's phrase table
+
 SVM_KNN:
   C: 32.0
   gamma: scale
@@ -99,7 +106,6 @@ train:
 # ---- experiments (SPEC §7) ----
 eval:
   settings: [in_distribution, ood_modifier, ood_direction]   # which experiments run (loso: see README)
-  models: [SVM_KNN, DMLP_B, DMLP_S, DAE_B, DAE_S]
   seed: 0                        # seeds the split generator
   workers: auto                  # parallel split workers per evaluation stage (auto = CPU cores); not a result param
   in_distribution:
@@ -121,3 +127,18 @@ tracking:                        # store: MLFLOW_TRACKING_URI, else sqlite <repo
   enabled: true                  # false: stages log nothing and never import mlflow
   experiment: forcelang          # MLflow experiment holding one parent run per dvc repro / dvc exp run
   on_error: warn                 # warn | fail when the tracking store is unreachable (outputs are written either way)
+
+paths:                           # every file between stages, written once: dvc.yaml and the stages read them here
+  trials: data/interim/trials.parquet
+  ingest_issues: reports/ingest_issues.csv
+  normalized: data/interim/normalized.parquet
+  norm_stats: data/interim/norm_stats.csv
+  profiles: data/processed/profiles.npz
+  index: data/processed/index.parquet
+  phrase_embeddings: data/processed/phrase_embeddings.npz
+  word_embeddings: data/processed/word_embeddings.npz
+  splits: data/processed/splits  # <setting>.json
+  eval: reports/eval             # <setting>/<MODEL>/
+  models: models                 # <MODEL>/
+  roundtrip: reports/roundtrip.csv
+  report: reports                # metrics.json, results.parquet, figures/, examples.csv, README.md

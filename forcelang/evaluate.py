@@ -1,16 +1,16 @@
 """Fit and score one model on every split of one setting: worker pool, per-split checkpoints, the stage's outputs.
 
 Where it sits: ``python -m stages.evaluate SETTING MODEL`` (the ``evaluate_{b,s}@(setting, model)`` stages) calls
-:func:`evaluate_setting` with the splits of ``data/processed/splits/<setting>.json``. For each split a worker process trains
+:func:`evaluate_setting` with the splits of ``<paths.splits>/<setting>.json``. For each split a worker process trains
 ``MODEL`` on the train rows (scaled units, seed from :func:`split_seed`), predicts the test rows both ways, maps the
 predicted impulses back to newton-seconds with each test trial's own participant ``scale`` and scores them with
-:func:`forcelang.metrics.score`. Outputs in ``reports/eval/<setting>/<MODEL>/``:
+:func:`forcelang.metrics.score`. Outputs in ``<paths.eval>/<setting>/<MODEL>/``:
 
 - ``splits.parquet``: setting, split, held_out, model, metric, value — the mean of each metric over a split's test
   trials (5 rows per split);
 - ``trials.parquet``: one row per (split, test trial): split, held_out, row, participant, trial, modifier,
   direction (true), pred_modifier, pred_direction, FPAcc, FDAcc, ModSim, DirSim, PhraseSim;
-- ``predictions.npz``: ``split`` (m,) str, ``row`` (m,) int64, ``impulse`` float32 (m, 768) predicted
+- ``predictions.npz``: ``split`` (m,) str, ``row`` (m,) int64, ``impulse`` float32 (m, 3 * steps) predicted
   phrase->force impulse in N·s, in the order of ``trials.parquet``;
 - ``checkpoints/<split>.npz`` + ``<split>.json``: a finished split. The json (written last) holds the split's
   :func:`split_key`; a rerun reuses a split only when its key matches, so an interrupted stage resumes and a
@@ -36,7 +36,9 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, metrics
-from forcelang.phrases import BinaryVector
+from forcelang.models import make_model, spec
+from forcelang.models.training import set_threads
+from forcelang.phrases import BinaryVector, PhraseTable
 from forcelang.progress import bar
 
 CHECKPOINTS = "checkpoints"
@@ -44,7 +46,7 @@ CHECKPOINTS = "checkpoints"
 
 @dataclass(frozen=True)
 class Inputs:
-    """The files an evaluation reads (``phrases`` only for the ``*_S`` models)."""
+    """The files an evaluation reads (``phrases``, the SBERT phrase table, only for the SBERT models)."""
 
     profiles: Path
     index: Path
@@ -63,11 +65,6 @@ class Inputs:
         return out
 
 
-def uses_phrase_table(model: str) -> bool:
-    """The SBERT models (``*_S``) read ``phrase_embeddings.npz``; the binary ones do not."""
-    return model.endswith("_S")
-
-
 def split_seed(base_seed: int, setting: str, split_index: int) -> int:
     """Deterministic per-split training seed from the model's ``seed`` param, the setting and the split index."""
     digest = hashlib.sha256(f"{int(base_seed)}|{setting}|{int(split_index)}".encode()).digest()
@@ -75,15 +72,16 @@ def split_seed(base_seed: int, setting: str, split_index: int) -> int:
 
 
 def split_key(
-    *, split: Mapping[str, Any], model: str, model_params: Mapping[str, Any], train_params: Mapping[str, Any],
-    hashes: Mapping[str, str], seed: int, binary: Mapping[str, Any] | None = None,
+    *, split: Mapping[str, Any], model: str, params: Mapping[str, Any], hashes: Mapping[str, str], seed: int,
+    binary: Mapping[str, Any] | None = None,
 ) -> str:
-    """Hash of everything a split's result depends on: rows, model + params, the binary vector, threads/precision,
-    input contents."""
+    """Hash of everything a split's result depends on: rows, the model's declaration and params section, the binary
+    vector, threads/precision, input contents."""
+    declared = spec(params, model)
     payload = {
-        "binary": binary,
-        "train": split["train"], "test": split["test"], "model": model, "params": dict(model_params),
-        "threads": train_params.get("threads"), "precision": train_params.get("precision"),
+        "binary": binary, "train": split["train"], "test": split["test"], "model": model,
+        "architecture": declared.architecture, "encoding": declared.encoding, "params": dict(params[model]),
+        "threads": params["train"]["threads"], "precision": params["train"]["precision"],
         "inputs": dict(sorted(hashes.items())), "seed": seed,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
@@ -106,8 +104,6 @@ class EvalSummary:
 @functools.lru_cache(maxsize=2)
 def _load_data(inputs: Inputs, _hashes: tuple) -> dict[str, Any]:
     """Loaded once per worker process (keyed by the input hashes, so a changed file is reread)."""
-    from forcelang.phrases import PhraseTable
-
     profiles = io.load_npz(inputs.profiles)
     index = pd.read_parquet(inputs.index)
     if len(index) != len(profiles["impulse"]):
@@ -131,10 +127,7 @@ def _positions(data: dict[str, Any], rows: Sequence[int], name: str) -> np.ndarr
 
 def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     """Train on one split's train rows, score its test rows, write its checkpoint; runs inside a worker."""
-    from forcelang.models import make_model
-    from forcelang.models.training import set_threads
-
-    set_threads(int(task["threads"]))
+    set_threads(int(task["params"]["train"]["threads"]))
     data = _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
     split = task["split"]
     train = _positions(data, split["train"], split["name"])
@@ -142,9 +135,8 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     index = data["index"]
     phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
     start = time.perf_counter()
-    binary = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else None
-    model = make_model(task["model"], task["model_params"], phrase_table=data["phrases"], binary=binary,
-                       seed=task["seed"], precision=task["precision"])
+    vectors = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else data["phrases"]
+    model = make_model(task["params"], task["model"], phrase_vectors=vectors, seed=task["seed"])
     model.fit(data["impulse"][train], [phrases[i] for i in train])
     fit_seconds = time.perf_counter() - start
     true_phrases = [phrases[i] for i in test]
@@ -219,26 +211,23 @@ def evaluate_setting(
     progress: bool = True,
 ) -> EvalSummary:
     """Evaluate ``model`` (params section ``params[model]``) on ``splits`` of ``setting``; write ``out_dir``."""
-    if model not in params:
-        raise ValueError(f"params.yaml has no section {model!r}")
+    sbert = spec(params, model).encoding == "sbert"
     if not splits:
         raise ValueError(f"splits: setting {setting!r} has no splits")
-    if uses_phrase_table(model) and inputs.phrases is None:
-        raise ValueError(f"{model} needs the phrase table (data/processed/phrase_embeddings.npz)")
-    if not uses_phrase_table(model):
+    if sbert and inputs.phrases is None:
+        raise ValueError(f"{model} needs the SBERT phrase table (paths.phrase_embeddings)")
+    if not sbert:
         inputs = Inputs(profiles=inputs.profiles, index=inputs.index, words=inputs.words)
     out = Path(out_dir)
     folder = out / CHECKPOINTS
     folder.mkdir(parents=True, exist_ok=True)
-    model_params = dict(params[model])
-    train_params = dict(params.get("train", {}))
     binary = None
-    if not uses_phrase_table(model):
+    if not sbert:
         # Over every trial of the data set (the authors' code builds its word list before splitting).
         index = pd.read_parquet(inputs.index, columns=["modifier", "direction"])
         phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
         binary = BinaryVector.from_params(params, phrases).config
-    threads = int(train_params.get("threads", 1))
+    threads = int(params["train"]["threads"])
     hashes = inputs.hashes()
     stems = [checkpoint_stem(s["name"]) for s in splits]
     if len(set(stems)) != len(stems):
@@ -247,16 +236,14 @@ def evaluate_setting(
     summary = EvalSummary()
     tasks = []
     for i, (split, stem) in enumerate(zip(splits, stems)):
-        seed = split_seed(model_params.get("seed", 0), setting, i)
-        key = split_key(split=split, model=model, model_params=model_params, train_params=train_params,
-                        hashes=hashes, seed=seed, binary=binary)
+        seed = split_seed(params[model].get("seed", 0), setting, i)  # SVM_KNN has no seed: it draws nothing
+        key = split_key(split=split, model=model, params=params, hashes=hashes, seed=seed, binary=binary)
         if _reusable(folder, stem, key):
             summary.reused.append(split["name"])
             continue
         summary.fitted.append(split["name"])
-        tasks.append({"split": dict(split), "model": model, "model_params": model_params, "seed": seed,
-                      "key": key, "binary": binary, "threads": threads, "precision": train_params.get("precision"), "inputs": inputs, "hashes": hashes,
-                      "checkpoints": str(folder)})
+        tasks.append({"split": dict(split), "model": model, "params": dict(params), "seed": seed, "key": key,
+                      "binary": binary, "inputs": inputs, "hashes": hashes, "checkpoints": str(folder)})
     keep = {f"{stem}{ext}" for stem in stems for ext in (".json", ".npz")}
     for stale in folder.iterdir():
         if stale.name not in keep:

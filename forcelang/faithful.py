@@ -12,6 +12,11 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from forcelang.models import declared
+
+#: The models of the authors' code (SPEC §5); a run that does not declare one of them is compared without it.
+AUTHORS_MODELS = ("SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_S")
+
 AUTHORS_CODE: dict[str, Any] = {
     "data.procedures": ["phrase_to_force"],          # Dataset.load(exclude_second_phase=True)
     "preprocess.normalize": "none",                  # no scaling of any kind
@@ -51,9 +56,14 @@ def lookup(params: Mapping[str, Any], key: str) -> Any:
 
 
 def deviations(params: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """``{key: (value in params, the authors' value)}`` for every key of :data:`AUTHORS_CODE` that differs."""
+    """``{key: (value in params, the authors' value)}`` for every key of :data:`AUTHORS_CODE` that differs; the
+    keys of a model the params do not declare (``models``) are not compared."""
+    models = declared(params)
     out = {}
     for key, theirs in AUTHORS_CODE.items():
+        section = key.split(".")[0]
+        if section in AUTHORS_MODELS and section not in models:
+            continue
         ours = lookup(params, key)
         if ours != theirs:  # 1 == 1.0: a YAML integer for a float param is no deviation
             out[key] = (ours, theirs)

@@ -7,8 +7,9 @@ Where it sits: the ``embed_words`` stage encodes ``forcelang.phrases.metric_word
 All impulses given to these functions are in newton-seconds (the evaluation maps scaled predictions back with the
 test trial's own participant scale before scoring):
 
-- FPAcc: mean squared error over all 768 values [Jx, Jy, Jz] (lower is better);
-- FDAcc: cosine of the final impulses J(T) (steps 255, 511, 767), 0 where either norm is below
+- FPAcc: mean squared error over all 3 x steps values [Jx, Jy, Jz] (768 at ``preprocess.steps: 256``; lower is
+  better);
+- FDAcc: cosine of the final impulses J(T) (each axis's last step), 0 where either norm is below
   :data:`ZERO_IMPULSE_TOL`;
 - ModSim / DirSim: cosine of the metric encoder's vectors of the predicted and true modifier / direction text
   (``vocab.direction_text`` with the table's ``metrics.direction_join``: "left up" as the authors' code, or
@@ -26,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, vocab
+from forcelang.preprocess import final_impulse
 from forcelang.vocab import Phrase
 
 METRICS: tuple[str, ...] = ("FPAcc", "FDAcc", "ModSim", "DirSim", "PhraseSim")
@@ -33,7 +35,6 @@ LOWER_IS_BETTER: frozenset[str] = frozenset({"FPAcc"})
 #: A final impulse with Euclidean norm below this (N·s) counts as zero: its direction is undefined, FDAcc = 0.
 #: Real pushes end at 1e-2 .. 1e1 N·s, float32 round-off of a zero profile stays far below 1e-9.
 ZERO_IMPULSE_TOL = 1e-9
-STEPS = 256
 
 
 class WordTable:
@@ -98,22 +99,17 @@ class WordTable:
 def _check_pair(pred: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     pred = np.asarray(pred, dtype=np.float64)
     true = np.asarray(true, dtype=np.float64)
-    if pred.shape != true.shape or pred.ndim != 2 or pred.shape[1] != 3 * STEPS:
+    if pred.shape != true.shape or pred.ndim != 2 or pred.shape[1] % 3:
         raise ValueError(
-            f"predicted {pred.shape} and true {true.shape} impulses must both have shape (n, {3 * STEPS})"
+            f"predicted {pred.shape} and true {true.shape} impulses must both have shape (n, 3 * steps)"
         )
     return pred, true
 
 
 def fpacc(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """MSE (n,) over all 768 impulse values, N·s²."""
+    """MSE (n,) over all 3 x steps impulse values, N·s²."""
     pred, true = _check_pair(pred, true)
     return np.mean((pred - true) ** 2, axis=1)
-
-
-def final_impulse(impulse: np.ndarray) -> np.ndarray:
-    """J(T) (n, 3): the last of the 256 steps of each axis."""
-    return np.asarray(impulse, dtype=np.float64).reshape(len(impulse), 3, STEPS)[:, :, -1]
 
 
 def fdacc(pred: np.ndarray, true: np.ndarray) -> np.ndarray:

@@ -401,7 +401,7 @@ class PhraseTable:
         return cls(phrases=phrases, vectors=vectors, model=name, texts=texts, join=join)
 
 
-def dataset_phrases(
+def dataset_texts(
     index: pd.DataFrame, *, source: str = "index", join: str = vocab.DEFAULT_JOIN
 ) -> list[tuple[str, Phrase]]:
     """Distinct free-text ``phrase`` values of a trial index with their ``(modifier, direction)`` labels, in order

@@ -132,6 +132,13 @@ def integrate(force: np.ndarray, *, duration: float) -> np.ndarray:
     return np.cumsum(force, axis=-1) * (duration / force.shape[-1])
 
 
+def final_impulse(impulse: np.ndarray) -> np.ndarray:
+    """J(T) float64 (n, 3) of flattened impulse profiles (n, 3 * steps) laid out as [Jx, Jy, Jz]: each axis's last
+    step."""
+    impulse = np.asarray(impulse, dtype=np.float64)
+    return impulse.reshape(len(impulse), 3, -1)[:, :, -1]
+
+
 def impulse_to_force(impulse: np.ndarray, *, duration: float, smooth: int = 1) -> np.ndarray:
     """Forces (..., 3, steps) of flattened impulse profiles (..., 3 * steps): the exact inverse of
     :func:`integrate` (first difference divided by T/N, with J = 0 before the first step), then a centred

@@ -1,8 +1,9 @@
 """The report of SPEC §8: tables, 95% intervals, heatmaps, example translations and ``reports/README.md``.
 
 Where it sits: last stage of the pipeline. ``python -m stages.report`` reads every
-``reports/eval/<setting>/<MODEL>/{splits.parquet, trials.parquet, predictions.npz}`` of ``eval.settings`` x
-``eval.models`` plus ``data/processed/{profiles.npz, index.parquet}`` and writes into ``reports/``:
+``<paths.eval>/<setting>/<MODEL>/{splits.parquet, trials.parquet, predictions.npz}`` of ``eval.settings`` x the
+declared models (``params.yaml``'s ``models``) plus ``paths.profiles``, ``paths.index`` and writes into
+``paths.report`` (``reports/``):
 
 - ``results.parquet``: setting, split, held_out, model, metric, value (one row per setting, split, model, metric);
 - ``metrics.json``: ``{setting: {model: {metric: {"mean": x, "ci95": [lo, hi]}}}}``. The unit of the interval is
@@ -18,7 +19,7 @@ Where it sits: last stage of the pipeline. ``python -m stages.report`` reads eve
 - ``README.md``: the configuration that produced the figures (the encoders, and every param that departs from the
   authors' code, ``forcelang.faithful``), the figures and a table of means with their intervals, the best model per
   metric in bold and whether its lead is *clear*: the best's mean lies outside the runner-up's interval and the
-  runner-up's mean outside the best's; and the round-trip table of ``reports/roundtrip.csv`` when given.
+  runner-up's mean outside the best's; and the round-trip table of ``paths.roundtrip`` when given.
 """
 
 from __future__ import annotations
@@ -33,11 +34,8 @@ import pandas as pd
 from forcelang import faithful, io, roundtrip, vocab
 from forcelang.metrics import LOWER_IS_BETTER, METRICS
 from forcelang.preprocess import impulse_to_force
+from forcelang.splits import HELD_OUT
 
-#: Settings whose splits each hold out one word (or participant): they get one row-per-split figure per metric.
-PER_HELD_OUT = ("ood_modifier", "ood_direction", "loso")
-HELD_OUT_LABEL = {"ood_modifier": "held-out modifier", "ood_direction": "held-out direction",
-                  "loso": "held-out participant"}
 EXAMPLES_PER_SETTING = 3
 AXIS_COLOURS = (("x", "tab:red"), ("y", "tab:green"), ("z", "tab:blue"))
 
@@ -305,11 +303,11 @@ def write_report(
     for setting in settings:
         names = [f"{setting}.png"]
         heatmap(setting_table(results, setting, models), fig_dir / names[0], title=setting)
-        if setting in PER_HELD_OUT:
+        if setting in HELD_OUT:  # one word (participant) per split: one row per split, a figure per metric
             for metric in METRICS:
                 names.append(f"{setting}_{metric}.png")
                 heatmap(held_out_table(results, setting, metric, models), fig_dir / names[-1],
-                        title=f"{setting}: {metric}", ylabel=HELD_OUT_LABEL[setting])
+                        title=f"{setting}: {metric}", ylabel=HELD_OUT[setting])
         names.append(f"examples_{setting}.png")
         example_tables.append(examples(setting, eval_dir, models, profiles=profiles, index=index,
                                        path=fig_dir / names[-1], smooth=smooth))

@@ -1,7 +1,7 @@
 """Train/test splits of the experiments (SPEC §7, plus ``loso``), made once so that every model sees the same ones.
 
-Where it sits: the ``splits`` stage reads ``data/processed/index.parquet`` and the ``eval:`` params and writes
-``data/processed/splits/<setting>.json`` = ``{setting: [{"name", "held_out", "train": [row...], "test": [row...]}]}``; every
+Where it sits: the ``splits@SETTING`` stage reads ``paths.index`` and the ``eval:`` params and writes
+``<paths.splits>/<setting>.json`` = ``{setting: [{"name", "held_out", "train": [row...], "test": [row...]}]}``; every
 ``evaluate_*@(setting, model)`` stage reads it. Rows are the ``row`` ids of the index (sorted lists).
 
 - ``in_distribution``: ``seeds`` random splits of all rows, ``test_fraction`` of them (at least one) in test;
@@ -23,6 +23,10 @@ import pandas as pd
 from forcelang import vocab
 
 SETTINGS: tuple[str, ...] = ("in_distribution", "ood_modifier", "ood_direction", "loso")
+#: The settings whose splits each hold out one word (or participant), with what the held-out value is called: the
+#: report draws one row per split for them.
+HELD_OUT: dict[str, str] = {"ood_modifier": "held-out modifier", "ood_direction": "held-out direction",
+                            "loso": "held-out participant"}
 
 
 def _split(name: str, held_out: str | None, train: np.ndarray, test: np.ndarray, setting: str) -> dict[str, Any]:
@@ -68,58 +72,28 @@ def held_out_splits(index: pd.DataFrame, *, column: str, values: Sequence[str], 
     return [_split(v, v, rows[mask_of != v], rows[mask_of == v], setting) for v in values]
 
 
-def make_splits(
-    index: pd.DataFrame,
-    *,
-    settings: Sequence[str],
-    seed: int,
-    in_distribution: Mapping[str, Any],
-    ood_modifier: Mapping[str, Any],
-    ood_direction: Mapping[str, Any],
-    loso: Mapping[str, Any],
-) -> dict[str, list[dict]]:
-    """The splits.json content for ``settings`` (keyword arguments are the ``eval:`` param sections)."""
+def make_splits(index: pd.DataFrame, setting: str, *, seed: int, options: Mapping[str, Any]) -> list[dict]:
+    """The splits of ``setting`` (the content of ``<setting>.json`` under its key); ``options`` is the setting's
+    ``eval.<setting>`` params section and ``seed`` is ``eval.seed``."""
     missing = [c for c in ("row", "participant", "modifier", "direction") if c not in index.columns]
     if missing:
         raise ValueError(f"index.parquet: missing columns {missing}")
     if index["row"].duplicated().any():
         raise ValueError("index.parquet: duplicate row ids")
-    unknown = [s for s in settings if s not in SETTINGS]
-    if unknown:
-        raise ValueError(f"eval.settings: unknown {unknown!r}; expected some of {', '.join(SETTINGS)}")
-    rows = index["row"].to_numpy()
-    out: dict[str, list[dict]] = {}
-    for setting in settings:
-        if setting == "in_distribution":
-            out[setting] = in_distribution_splits(
-                rows, seeds=in_distribution["seeds"], test_fraction=in_distribution["test_fraction"], seed=seed
-            )
-        elif setting == "ood_modifier":
-            words = _words(ood_modifier.get("words", "all"), index["modifier"].tolist(), vocab.MODIFIERS,
-                           setting, "words")
-            out[setting] = held_out_splits(index, column="modifier", values=words, setting=setting)
-        elif setting == "ood_direction":
-            words = _words(ood_direction.get("words", "all"), index["direction"].tolist(), vocab.DIRECTIONS,
-                           setting, "words")
-            out[setting] = held_out_splits(index, column="direction", values=words, setting=setting)
-        else:
-            present = sorted(index["participant"].astype(str).unique())
-            people = _words(loso.get("participants", "all"), present, present, setting, "participants")
-            out[setting] = held_out_splits(index, column="participant", values=people, setting=setting)
-        if not out[setting]:
-            raise ValueError(f"splits: setting {setting!r} has no split (no held-out word present in the data)")
-    return out
-
-
-def validate_splits(splits: Mapping[str, Any], rows: Sequence[int], *, source: str = "splits.json") -> None:
-    """Check a loaded splits file against the index rows: every split names existing rows on both sides."""
-    known = set(int(r) for r in rows)
-    for setting, items in splits.items():
-        for i, item in enumerate(items):
-            for side in ("train", "test"):
-                if not item.get(side):
-                    raise ValueError(f"{source}: {setting}[{i}] ({item.get('name')!r}) has an empty {side} side")
-                bad = [r for r in item[side] if int(r) not in known]
-                if bad:
-                    raise ValueError(f"{source}: {setting}[{i}] ({item.get('name')!r}) {side} rows {bad[:5]} are "
-                                     "not in index.parquet; rerun the splits stage")
+    if setting not in SETTINGS:
+        raise ValueError(f"eval.settings: unknown {setting!r}; expected some of {', '.join(SETTINGS)}")
+    if setting == "in_distribution":
+        splits = in_distribution_splits(index["row"].to_numpy(), seeds=options["seeds"],
+                                        test_fraction=options["test_fraction"], seed=seed)
+    elif setting in ("ood_modifier", "ood_direction"):
+        column, vocabulary = ("modifier", vocab.MODIFIERS) if setting == "ood_modifier" else ("direction",
+                                                                                            vocab.DIRECTIONS)
+        words = _words(options["words"], index[column].tolist(), vocabulary, setting, "words")
+        splits = held_out_splits(index, column=column, values=words, setting=setting)
+    else:
+        present = sorted(index["participant"].astype(str).unique())
+        people = _words(options["participants"], present, present, setting, "participants")
+        splits = held_out_splits(index, column="participant", values=people, setting=setting)
+    if not splits:
+        raise ValueError(f"splits: setting {setting!r} has no split (no held-out word present in the data)")
+    return splits

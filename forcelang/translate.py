@@ -155,10 +155,10 @@ class ForceLanguage:
     def phrase_table(self) -> PhraseTable:
         """The MVV candidates for open vocabulary: the 235 MVV phrases rendered with ``translate.direction_join``
         ("Move slightly down and forward.", as the authors' ``arbitrary_sentence_warpper``) and encoded with
-        ``embed.sbert_model``; a ``*_S`` model's own table when it was made that way."""
+        ``embed.sbert_model``; an SBERT model's own table when it was made that way."""
         if self._table is None:
             join = str(self.params["translate"]["direction_join"])
-            own = getattr(self.translator, "phrase_table", None)
+            own = self._own_table()
             encoder = self.encoder()
             if own is not None and own.join == join and own.model == sbert.encoder_name(encoder):
                 self._table = own
@@ -166,11 +166,16 @@ class ForceLanguage:
                 self._table = PhraseTable.encode(encoder, join=join)
         return self._table
 
+    def _own_table(self) -> PhraseTable | None:
+        """An SBERT model's own phrase table (None for a binary model)."""
+        vectors = self.translator.phrase_vectors
+        return vectors if isinstance(vectors, PhraseTable) else None
+
     def encoder(self) -> "SentenceTransformer":
         if self._encoder is None:
             name = str(self.params["embed"]["sbert_model"])
             self._encoder = sbert.load_encoder(name)
-            own = getattr(self.translator, "phrase_table", None)
+            own = self._own_table()
             if own is not None and own.model != sbert.model_id(name):
                 warnings.warn(f"model {self.translator.name} was trained with phrase vectors of {own.model!r} but "
                               f"embed.sbert_model is {name!r}; open-vocabulary similarities compare the two",

@@ -1,7 +1,7 @@
 """Stage ``embed``: SBERT vectors of the 235 MVV phrases and of every distinct free-text phrase of the data set.
 
-In: ``data/processed/index.parquet`` and params ``embed.sbert_model``, ``embed.direction_join``, ``embed.batch_size``. Out:
-``data/processed/phrase_embeddings.npz`` (``text``, ``modifier``, ``direction``, ``is_mvv``, ``vector``, ``model``),
+In: ``paths.index`` and params ``embed.sbert_model``, ``embed.direction_join``, ``embed.batch_size``. Out:
+``paths.phrase_embeddings`` (``text``, ``modifier``, ``direction``, ``is_mvv``, ``vector``, ``model``),
 read by the ``*_S`` models so that nothing later loads SBERT to encode the training phrases again.
 """
 
@@ -12,29 +12,26 @@ import time
 import pandas as pd
 
 from forcelang import io, sbert
-from forcelang.phrases import PhraseTable, dataset_phrases
+from forcelang.phrases import PhraseTable, dataset_texts
 from forcelang.tracking import stage_run
-
-INDEX = "data/processed/index.parquet"
-OUT = "data/processed/phrase_embeddings.npz"
-
 
 def main() -> None:
     params = io.load_params()
+    paths = params["paths"]
     with stage_run("embed", params, keys=["embed"]) as run:
         name = str(params["embed"]["sbert_model"])
         start = time.perf_counter()
         join = str(params["embed"]["direction_join"])
         encoder = sbert.load_encoder(name)
-        index = pd.read_parquet(INDEX, columns=["phrase", "modifier", "direction"])
+        index = pd.read_parquet(paths["index"], columns=["phrase", "modifier", "direction"])
         table = PhraseTable.encode(
             encoder,
-            extra_texts=dataset_phrases(index, source=INDEX, join=join),
+            extra_texts=dataset_texts(index, source=paths["index"], join=join),
             model=sbert.model_id(name),
             batch_size=int(params["embed"]["batch_size"]),
             join=join,
         )
-        table.save_npz(OUT)
+        table.save_npz(paths["phrase_embeddings"])
         run.set_tags({"sbert_model": table.model, "direction_join": join})
         run.log_metrics(
             {"phrases": len(table.phrases), "dim": table.dim, "seconds": time.perf_counter() - start}

@@ -1,42 +1,41 @@
 """Stage ``evaluate_{b,s}@SETTING-MODEL``: train MODEL on every split of SETTING and score it.
 
-``python -m stages.evaluate SETTING MODEL`` -> ``reports/eval/SETTING/MODEL/`` (see ``forcelang.evaluate``).
+``python -m stages.evaluate SETTING MODEL`` -> ``<paths.eval>/SETTING/MODEL/`` (see ``forcelang.evaluate``).
 """
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
+import typer
+
 from forcelang import io, tracking
-from forcelang.evaluate import Inputs, evaluate_setting, uses_phrase_table
+from forcelang.evaluate import Inputs, evaluate_setting
+from forcelang.models import spec
 
 
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m stages.evaluate", description=__doc__)
-    parser.add_argument("setting")
-    parser.add_argument("model")
-    args = parser.parse_args(argv)
+def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
+         model: str = typer.Argument(..., help="a model params.yaml declares under `models`")) -> None:
     params = io.load_params()
-    splits_file = f"data/processed/splits/{args.setting}.json"  # written by the stage splits@SETTING
+    paths = params["paths"]
+    splits_file = Path(paths["splits"]) / f"{setting}.json"  # written by the stage splits@SETTING
     splits = io.read_json(splits_file)
-    if args.setting not in splits:
-        raise SystemExit(f"{splits_file} has no setting {args.setting!r} (has {', '.join(splits)}); "
-                         f"rerun `dvc repro splits@{args.setting}`")
+    if setting not in splits:
+        raise SystemExit(f"{splits_file} has no setting {setting!r} (has {', '.join(splits)}); "
+                         f"rerun `dvc repro splits@{setting}`")
     inputs = Inputs(
-        profiles=Path("data/processed/profiles.npz"),
-        index=Path("data/processed/index.parquet"),
-        words=Path("data/processed/word_embeddings.npz"),
-        phrases=Path("data/processed/phrase_embeddings.npz") if uses_phrase_table(args.model) else None,
+        profiles=Path(paths["profiles"]),
+        index=Path(paths["index"]),
+        words=Path(paths["word_embeddings"]),
+        phrases=Path(paths["phrase_embeddings"]) if spec(params, model).encoding == "sbert" else None,
     )
-    with tracking.stage_run(f"evaluate@{args.setting}-{args.model}", params, keys=[args.model, "train", "binary"]) as run:
+    with tracking.stage_run(f"evaluate@{setting}-{model}", params, keys=[model, "train", "binary"]) as run:
         summary = evaluate_setting(
-            args.setting, args.model, splits=splits[args.setting], params=params, inputs=inputs,
-            out_dir=f"reports/eval/{args.setting}/{args.model}", workers=params["eval"].get("workers", "auto"),
+            setting, model, splits=splits[setting], params=params, inputs=inputs,
+            out_dir=Path(paths["eval"]) / setting / model, workers=params["eval"]["workers"],
         )
-        log_setting(run, args.setting, args.model, summary.split_means, [s["name"] for s in splits[args.setting]])
-        run.set_tags({"setting": args.setting, "model": args.model, "splits_fitted": str(len(summary.fitted)),
+        log_setting(run, setting, model, summary.split_means, [s["name"] for s in splits[setting]])
+        run.set_tags({"setting": setting, "model": model, "splits_fitted": str(len(summary.fitted)),
                       "splits_reused": str(len(summary.reused))})
 
 
@@ -55,5 +54,6 @@ def log_setting(run: tracking.StageRun, setting: str, model: str, split_means, o
         child.log_metrics(summary)
     run.log_metrics(summary)
 
+
 if __name__ == "__main__":
-    main()
+    typer.run(main)

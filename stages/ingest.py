@@ -1,7 +1,7 @@
 """Stage ``ingest``: validate every participant folder under ``data.raw_dir`` and collect the trials (SPEC §2).
 
-In: ``<data.raw_dir>/<participant>/{trials,forces}.csv`` (only read). Out: ``data/interim/trials.parquet`` (one row
-per trial with its raw samples) and, always, ``reports/ingest_issues.csv`` (header only when the data is clean).
+In: ``<data.raw_dir>/<participant>/{trials,forces}.csv`` (only read). Out: ``paths.trials`` (one row per trial with
+its raw samples) and, always, ``paths.ingest_issues`` (header only when the data is clean).
 With ``data.on_invalid: fail`` any problem stops the stage: every problem goes to stderr, the issues file lists
 them, no table is written, and the exit status is 1. With ``skip`` the invalid trials are dropped and listed.
 """
@@ -14,26 +14,23 @@ from forcelang import io
 from forcelang.rawdata import Problem, RawDataError, issues_frame, load_raw
 from forcelang.tracking import stage_run
 
-TRIALS = "data/interim/trials.parquet"
-ISSUES = "reports/ingest_issues.csv"
-
-
 def main() -> None:
     params = io.load_params()
-    data = params["data"]
+    data, paths = params["data"], params["paths"]
+    trials, issues_file = paths["trials"], paths["ingest_issues"]
     with stage_run("ingest", params, keys=["data"]) as run:
         try:
             table, issues = load_raw(data["raw_dir"], on_invalid=data.get("on_invalid", "fail"))
         except RawDataError as err:
-            io.write_csv(ISSUES, issues_frame(err.problems))
-            run.log_artifact(ISSUES)
+            io.write_csv(issues_file, issues_frame(err.problems))
+            run.log_artifact(issues_file)
             print(err, file=sys.stderr)
             hint = "" if data.get("on_invalid") == "skip" else " or set data.on_invalid: skip"
-            print(f"ingest: stopped; fix the data{hint} (problems also listed in {ISSUES})", file=sys.stderr)
+            print(f"ingest: stopped; fix the data{hint} (problems also listed in {issues_file})", file=sys.stderr)
             sys.exit(1)
-        io.write_parquet(TRIALS, table)
-        io.write_csv(ISSUES, issues)
-        run.log_artifact(ISSUES)
+        io.write_parquet(trials, table)
+        io.write_csv(issues_file, issues)
+        run.log_artifact(issues_file)
         dropped = issues[["participant", "procedure", "trial"]].drop_duplicates()
         run.log_metrics({
             "participants": table["participant"].nunique(),
@@ -43,11 +40,11 @@ def main() -> None:
             "dropped_trials": len(dropped),
         })
         if len(issues):
-            print(f"ingest: skipped invalid data ({len(issues)} problem(s), also listed in {ISSUES}):",
+            print(f"ingest: skipped invalid data ({len(issues)} problem(s), also listed in {issues_file}):",
                   file=sys.stderr)
             for issue in issues.astype(object).where(issues.notna(), None).itertuples(index=False):
                 print(f"  {Problem(issue.file, issue.row, issue.column, issue.problem)}", file=sys.stderr)
-        print(f"ingest: {len(table)} trials of {table['participant'].nunique()} participants -> {TRIALS}")
+        print(f"ingest: {len(table)} trials of {table['participant'].nunique()} participants -> {trials}")
 
 
 if __name__ == "__main__":

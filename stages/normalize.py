@@ -1,7 +1,6 @@
 """Stage ``normalize``: keep ``data.procedures`` and scale each participant's forces (SPEC §3).
 
-In: ``data/interim/trials.parquet``. Out: ``data/interim/normalized.parquet`` (forces / scale) and
-``data/interim/norm_stats.csv`` (``participant,method,scale``, the numbers that map back to newtons).
+In: ``paths.trials``. Out: ``paths.normalized`` (forces / scale) and ``paths.norm_stats`` (``participant,method,scale``, the numbers that map back to newtons).
 """
 
 from __future__ import annotations
@@ -12,20 +11,16 @@ from forcelang import io
 from forcelang.preprocess import normalize
 from forcelang.tracking import stage_run
 
-TRIALS = "data/interim/trials.parquet"
-NORMALIZED = "data/interim/normalized.parquet"
-STATS = "data/interim/norm_stats.csv"
-
-
 def main() -> None:
     params = io.load_params()
+    paths = params["paths"]
     with stage_run("normalize", params, keys=["data", "preprocess"]) as run:
-        table = pd.read_parquet(TRIALS)
+        table = pd.read_parquet(paths["trials"])
         normalized, stats = normalize(
             table, procedures=params["data"]["procedures"], method=params["preprocess"]["normalize"]
         )
-        io.write_parquet(NORMALIZED, normalized)
-        io.write_csv(STATS, stats)
+        io.write_parquet(paths["normalized"], normalized)
+        io.write_csv(paths["norm_stats"], stats)
         run.log_metrics(
             {
                 "trials": len(normalized),
@@ -34,7 +29,7 @@ def main() -> None:
                 "scale_max": float(stats["scale"].max()),
             }
         )
-        run.log_artifact(STATS)
+        run.log_artifact(paths["norm_stats"])
 
 
 if __name__ == "__main__":

@@ -1,24 +1,37 @@
-"""Shared test helpers: writing raw participant folders (SPEC §2) and the path of the digitized real data.
+"""Shared test helpers: the repository's params, a synthetic study, raw participant folders (SPEC §2), and the
+digitized real data.
 
-Import the plain helpers in a test module with ``from conftest import write_participant, valid_rows, DIGITIZED``;
+Import the plain helpers in a test module with ``from conftest import repo_params, synthetic_study, DIGITIZED``;
 the ``make_participant`` fixture writes a small valid participant under ``tmp_path``.
 """
 
 from __future__ import annotations
 
+import copy
 import csv
+import functools
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+import numpy as np
 import pytest
+import yaml
 
 TRIALS_HEADER = ("procedure", "trial", "phrase", "modifier", "direction")
 FORCES_HEADER = ("procedure", "trial", "t", "fx", "fy", "fz")
 
-#: The digitized data set beside the repository (8 participants); tests using it skip when it is absent.
-DIGITIZED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "digitized"
+REPO = Path(__file__).resolve().parents[1]
+#: The digitized data set beside the repository (8 participants); CI always has ``../shared``.
+DIGITIZED = REPO.parent / "shared" / "data" / "digitized"
 
 Row = Sequence[Any] | Mapping[str, Any]
+
+
+@pytest.fixture(scope="session")
+def digitized() -> Path:
+    """The digitized real data (``../shared/data/digitized``); its absence is a failure, not a skip: CI has it."""
+    assert DIGITIZED.is_dir(), f"{DIGITIZED} is missing: the tests need ../shared beside the repository"
+    return DIGITIZED
 
 
 def _write_csv(path: Path, header: Sequence[str] | None, rows: Sequence[Row]) -> None:
@@ -85,3 +98,44 @@ def with_packaged_encoder(params: dict) -> dict:
     params["embed"]["sbert_model"] = PACKAGED_ENCODER
     params["metrics"]["sbert_model"] = PACKAGED_ENCODER
     return params
+
+
+@functools.cache
+def _shipped_params() -> dict:
+    return yaml.safe_load((REPO / "params.yaml").read_text(encoding="utf-8"))
+
+
+def repo_params(*, epochs: int | None = None) -> dict:
+    """A fresh copy of the repository's ``params.yaml``, on the packaged encoder and with tracking off; ``epochs``
+    shortens every neural model's training (the hyperparameters live only in params.yaml, so tests start there)."""
+    params = with_packaged_encoder(copy.deepcopy(_shipped_params()))
+    params["tracking"]["enabled"] = False
+    if epochs is not None:
+        for section in params.values():
+            if isinstance(section, dict) and "epochs" in section:
+                section["epochs"] = int(epochs)
+    return params
+
+
+STUDY_DIRECTIONS = ("left", "right", "forward", "backward", "up", "down")
+STUDY_MODIFIERS = {"slightly": (0.4, 1.0), "greatly": (1.6, 2.0), "quickly": (1.0, 0.5)}  # word: (A, d)
+
+
+def synthetic_study(repeats: int = 6, seed: int = 0, *, steps: int = 256,
+                    duration: float = 4.0) -> tuple[np.ndarray, list[tuple[str, str]]]:
+    """A clean study: 6 basic directions x 3 modifiers, each trial an impulse ramp from 0 to ``A`` along the
+    direction over ``d`` seconds (``A``, ``d`` set by the modifier) with a little noise; ``repeats`` trials per
+    phrase. Returns impulse float32 (n, 3 * steps) and the phrases."""
+    from forcelang import vocab
+
+    rng = np.random.default_rng(seed)
+    t = np.linspace(duration / steps, duration, steps)
+    impulse, phrases = [], []
+    for modifier, (amp, dur) in STUDY_MODIFIERS.items():
+        for direction in STUDY_DIRECTIONS:
+            for _ in range(repeats):
+                ramp = amp * rng.uniform(0.9, 1.1) * np.clip(t / (dur * rng.uniform(0.9, 1.1)), 0.0, 1.0)
+                profile = vocab.direction_vector(direction)[:, None] * ramp[None, :]
+                impulse.append((profile + rng.normal(0.0, 0.01, profile.shape)).ravel())
+                phrases.append((modifier, direction))
+    return np.asarray(impulse, dtype=np.float32), phrases

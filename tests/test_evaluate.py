@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import os
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import repo_params
 from forcelang import io, metrics, vocab
 from forcelang.evaluate import Inputs, evaluate_setting, split_seed
 from forcelang.phrases import PhraseTable, metric_words
 from forcelang.splits import make_splits
-
-TINY = {"hidden": [8], "latent_dim": 4, "dropout": 0.0, "epochs": 2, "lr": 0.001, "noise": 0.05, "k_r": 1.0,
-        "k_z": 1.0, "k_t": 1.0, "contrastive": "infonce", "temperature": 0.1, "margin": 1.0, "lambda": 0.01,
-        "seed": 0}
-
 
 @pytest.fixture
 def data(tmp_path) -> tuple[Inputs, pd.DataFrame]:
@@ -45,20 +42,29 @@ def data(tmp_path) -> tuple[Inputs, pd.DataFrame]:
     return inputs, index
 
 
-def the_splits(index, seeds=2):
-    return make_splits(index, settings=["in_distribution", "ood_direction"], seed=0,
-                       in_distribution={"seeds": seeds, "test_fraction": 0.2}, ood_modifier={},
-                       ood_direction={"words": "all"}, loso={})
+def tiny_params() -> dict:
+    """The shipped params with two-epoch, one-hidden-layer nets."""
+    params = repo_params(epochs=2)
+    for name in ("DMLP_B", "DAE_S"):
+        params[name]["hidden"] = [8]
+    params["DAE_S"]["latent_dim"] = 4
+    params["train"]["threads"] = 1
+    return params
 
 
-DMLP = {k: TINY[k] for k in ("hidden", "epochs", "lr", "noise", "seed")}
-PARAMS = {"SVM_KNN": {"C": 32.0, "gamma": "scale", "k": 1}, "DMLP_B": DMLP, "DAE_S": {**TINY},
-          "binary": {"vector": "data_words"}, "train": {"threads": 1}}
+PARAMS = tiny_params()
+
+
+def with_svm_c(c: float) -> dict:
+    params = tiny_params()
+    params["SVM_KNN"]["C"] = c
+    return params
 
 
 def run(inputs, index, out, model="SVM_KNN", params=PARAMS, seeds=2, workers=1):
-    return evaluate_setting("in_distribution", model, splits=the_splits(index, seeds)["in_distribution"],
-                            params=params, inputs=inputs, out_dir=out, workers=workers, progress=False)
+    splits = make_splits(index, "in_distribution", seed=0, options={"seeds": seeds, "test_fraction": 0.2})
+    return evaluate_setting("in_distribution", model, splits=splits, params=params, inputs=inputs, out_dir=out,
+                            workers=workers, progress=False)
 
 
 def test_outputs_and_newton_seconds(data, tmp_path):
@@ -91,16 +97,16 @@ def test_checkpoints_reused_and_invalidated(data, tmp_path):
     again = run(inputs, index, out)
     assert again.fitted == [] and again.reused == ["seed00", "seed01"]
     assert {p.name: p.stat().st_mtime_ns for p in (out / "checkpoints").iterdir()} == before
-    changed = run(inputs, index, out, params={**PARAMS, "SVM_KNN": {**PARAMS["SVM_KNN"], "C": 8.0}})
+    changed = run(inputs, index, out, params=with_svm_c(8.0))
     assert changed.fitted == ["seed00", "seed01"]
     # a split leaving the setting takes its checkpoint with it
-    fewer = run(inputs, index, out, seeds=1, params={**PARAMS, "SVM_KNN": {**PARAMS["SVM_KNN"], "C": 8.0}})
+    fewer = run(inputs, index, out, seeds=1, params=with_svm_c(8.0))
     assert fewer.reused == ["seed00"]
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["seed00.json", "seed00.npz"]
     # a changed input file invalidates too
     index2 = index.assign(scale=index["scale"] * 2)
     io.write_parquet(inputs.index, index2)
-    assert run(inputs, index2, out, seeds=1).fitted == ["seed00"]
+    assert run(inputs, index2, out, seeds=1, params=with_svm_c(8.0)).fitted == ["seed00"]
 
 
 def test_results_do_not_depend_on_workers(data, tmp_path):
@@ -121,6 +127,9 @@ def test_sbert_model_needs_and_uses_the_phrase_table(data, tmp_path):
             model="DAE_S")
 
 
-def test_split_seed_is_deterministic_and_distinct():
-    assert split_seed(0, "in_distribution", 3) == split_seed(0, "in_distribution", 3)
+def test_split_seed_is_the_same_in_another_process_and_distinct():
+    code = "from forcelang.evaluate import split_seed; print(split_seed(0, 'in_distribution', 3))"
+    other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           env={"PYTHONHASHSEED": "123"})  # a hash-based seed would change with the hash seed
+    assert int(other.stdout) == split_seed(0, "in_distribution", 3)
     assert len({split_seed(0, s, i) for s in ("a", "b") for i in range(10)}) == 20

@@ -16,10 +16,10 @@ import torch
 import torch.nn.functional as F
 import yaml
 
+from conftest import repo_params
 from forcelang import faithful, io, vocab
 from forcelang.models import make_model
-from forcelang.models.losses import phrase_cross_entropy, slot_cross_entropy
-from forcelang.models.nets import MLP
+from forcelang.models.phrase_codecs import BinaryCodec
 from forcelang.phrases import BinaryVector
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,19 +56,19 @@ def test_every_stage_depends_on_the_faithful_params_it_reads():
     assert "preprocess.trim" in stages["resample"]["params"]
     assert "embed.direction_join" in stages["embed"]["params"]
     assert "metrics.direction_join" in stages["embed_words"]["params"]
-    assert "binary" in stages["evaluate_b"]["params"] and "binary" in stages["train"]["params"]
+    assert "binary" in stages["evaluate_b"]["params"] and "binary" in stages["train_b"]["params"]
+    assert "binary" not in stages["evaluate_s"]["params"] and "binary" not in stages["train_s"]["params"]
 
 
 def test_shipped_models_are_built_as_the_authors_code():
     phrases = [("slightly", "up"), ("", "down-forward")]
     binary = BinaryVector.for_data(SHIPPED["binary"]["vector"], phrases)
-    svm = make_model("SVM_KNN", SHIPPED["SVM_KNN"], binary=binary)
-    assert (svm.knn, svm.ramp, svm.binary) == ("nearest_trials", "linspace", binary)
-    dmlp = make_model("DMLP_B", SHIPPED["DMLP_B"], binary=binary)
-    nets = dmlp._build(binary.dim)
-    assert nets["force_to_phrase"].activation == "silu" and nets["phrase_to_force"].activation == "relu"
-    dae = make_model("DAE_B", SHIPPED["DAE_B"], binary=binary)
-    assert all(net.activation == "relu" for net in dae._build(binary.dim).values())
+    svm = make_model(SHIPPED, "SVM_KNN", phrase_vectors=binary)
+    assert (svm.params["knn"], svm.params["ramp"], svm.phrase_vectors) == ("nearest_trials", "linspace", binary)
+    nets = make_model(SHIPPED, "DMLP_B", phrase_vectors=binary)._nets(768)
+    assert isinstance(nets.force_to_phrase[1], torch.nn.SiLU) and isinstance(nets.phrase_to_force[1], torch.nn.ReLU)
+    dae = make_model(SHIPPED, "DAE_B", phrase_vectors=binary)._nets(768)
+    assert all(isinstance(net[1], torch.nn.ReLU) for net in dae.children())
 
 
 # ---- the binary phrase vector (src/embedder.py BinaryEmbedder on merge_directions, as results.ipynb runs it)
@@ -104,28 +104,19 @@ def test_phrase_cross_entropy_of_a_known_two_trial_batch():
     logits = torch.tensor([[ln3, 0.0, 0.0, 0.0], [0.0, ln3, ln3, 0.0]])
     targets = torch.tensor([[0, 1], [0, 0]])
     expected = -(math.log(0.75 + 1e-9) + math.log(0.5 + 1e-9) + math.log(0.25 + 1e-9) + math.log(0.75 + 1e-9)) / 8
-    assert phrase_cross_entropy(logits, targets).item() == pytest.approx(expected, rel=1e-6)
+    two_words = BinaryVector("data_words", ("", "up"))
+    vector_mean, slot_sum = BinaryCodec(two_words, "vector_mean"), BinaryCodec(two_words, "slot_sum")
+    assert vector_mean.error(logits, targets).item() == pytest.approx(expected, rel=1e-6)
     # the same as the authors' dense form: -mean(Y * log(softmax + 1e-9)) over all n x 2W entries
     y = torch.tensor([[1.0, 0, 0, 1], [1, 0, 1, 0]])
     dense = -torch.mean(y * torch.log(F.softmax(logits.reshape(2, 2, 2), -1).reshape(2, 4) + 1e-9))
-    assert phrase_cross_entropy(logits, targets).item() == pytest.approx(dense.item(), rel=1e-6)
+    assert vector_mean.error(logits, targets).item() == pytest.approx(dense.item(), rel=1e-6)
     # slot_sum, the variant: each slot's cross-entropy averaged over the trials, summed (= 8 / 2 = 4 x larger here)
-    slot_sum = -(math.log(0.75) + math.log(0.25)) / 2 - (math.log(0.5) + math.log(0.75)) / 2
-    assert slot_cross_entropy(logits, targets).item() == pytest.approx(slot_sum, rel=1e-6)
+    by_hand = -(math.log(0.75) + math.log(0.25)) / 2 - (math.log(0.5) + math.log(0.75)) / 2
+    assert slot_sum.error(logits, targets).item() == pytest.approx(by_hand, rel=1e-6)
 
 
-# ---- the networks (src/model.py MLPModel, DualAutoencoderModel)
-def test_silu_mlp_is_linear_silu_linear():
-    net = MLP([3, 4, 2], activation="silu")
-    net.reset(torch.Generator().manual_seed(0))
-    x = torch.randn(5, 3, generator=torch.Generator().manual_seed(1))
-    first, last = net.layers
-    expected = F.linear(F.silu(F.linear(x, first.weight, first.bias)), last.weight, last.bias)
-    torch.testing.assert_close(net(x), expected)
-    with pytest.raises(ValueError, match="activation must be one of relu, silu"):
-        MLP([3, 2], activation="tanh")
-
-
+# ---- the networks (src/model.py MLPModel, DualAutoencoderModel): layer order in tests/models/test_dmlp.py
 def tiny_study() -> tuple[np.ndarray, list[tuple[str, str]]]:
     rng = np.random.default_rng(0)
     phrases = [("slightly", "up"), ("greatly", "left"), ("", "down-forward")] * 4
@@ -133,25 +124,25 @@ def tiny_study() -> tuple[np.ndarray, list[tuple[str, str]]]:
     return (finals[:, :, None] * np.linspace(0, 1, 256)).reshape(12, 768).astype(np.float32), phrases
 
 
-TINY = {"hidden": [16, 8], "latent_dim": 4, "epochs": 5, "seed": 3}
+def fit_tiny(name: str, **overrides) -> np.ndarray:
+    """phrase -> force of model ``name`` (shipped params, small nets, 5 epochs) fitted on :func:`tiny_study`."""
+    impulse, phrases = tiny_study()
+    params = repo_params(epochs=5)
+    params[name].update({"hidden": [16, 8], "seed": 3, **({"latent_dim": 4} if name == "DAE_B" else {}), **overrides})
+    model = make_model(params, name, phrase_vectors=BinaryVector.for_data("data_words", phrases))
+    return model.fit(impulse, phrases).phrase_to_force(phrases)
 
 
 def test_dae_dropout_acts_on_the_decoders_too():
-    impulse, phrases = tiny_study()
-    fits = {nets: make_model("DAE_B", {**TINY, "dropout_nets": nets}).fit(impulse, phrases).phrase_to_force(phrases)
-            for nets in ("all", "encoders")}
+    fits = {nets: fit_tiny("DAE_B", dropout_nets=nets) for nets in ("all", "encoders")}
     assert not np.allclose(fits["all"], fits["encoders"])
-    no_dropout = {nets: make_model("DAE_B", {**TINY, "dropout": 0.0, "dropout_nets": nets}).fit(impulse, phrases)
-                  .phrase_to_force(phrases) for nets in ("all", "encoders")}
+    no_dropout = {nets: fit_tiny("DAE_B", dropout=0.0, dropout_nets=nets) for nets in ("all", "encoders")}
     np.testing.assert_array_equal(no_dropout["all"], no_dropout["encoders"])
 
 
 def test_dmlp_dropout_is_on_the_phrase_to_force_net():
-    impulse, phrases = tiny_study()
-
-    def fit(**params):
-        dmlp = {k: v for k, v in TINY.items() if k != "latent_dim"}
-        return make_model("DMLP_B", {**dmlp, **params}).fit(impulse, phrases).phrase_to_force(phrases)
+    def fit(**overrides):
+        return fit_tiny("DMLP_B", **overrides)
 
     assert not np.allclose(fit(), fit(dropout_phrase_to_force=0.0))
     np.testing.assert_array_equal(fit(dropout_phrase_to_force=0.0), fit(dropout_phrase_to_force=0.0))

@@ -106,5 +106,7 @@ def test_word_table_npz_roundtrip(tmp_path, table):
 
 
 def test_shape_errors():
-    with pytest.raises(ValueError, match=r"\(n, 768\)"):
+    with pytest.raises(ValueError, match=r"\(n, 3 \* steps\)"):
         metrics.fpacc(np.zeros((1, 10)), np.zeros((1, 10)))
+    # any number of steps: 128 steps per axis score as well as 256
+    assert metrics.fpacc(np.ones((2, 384)), np.zeros((2, 384))).tolist() == [1.0, 1.0]

@@ -1,5 +1,10 @@
 """End to end: ``dvc repro`` of the real pipeline on a tiny simulated study, then a DAE_S param change that reruns
-exactly the DAE_S evaluations, train@DAE_S and the report."""
+exactly the DAE_S evaluations, train_s@DAE_S and what follows.
+
+The study is run with params a user changes: profiles of 128 steps over 3.5 s (not the paper's 256 over 4 s), and
+a sixth model, ``DAE_B_SMALL``, added as ``docs/architecture.md`` says (one line under ``models``, one params
+section), so every stage derives its dimensions and its model list from the params.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +24,8 @@ from conftest import with_packaged_encoder
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
-MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_S"]
+MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_B_SMALL", "DAE_S"]  # the report's order (architecture, B, S)
+STEPS, DURATION = 128, 3.5
 SETTINGS = ["in_distribution", "ood_modifier", "ood_direction", "loso"]
 
 pytestmark = pytest.mark.slow
@@ -39,11 +45,6 @@ def stages_run(output: str) -> set[str]:
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory) -> Path:
-    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
-    scripts = {re.search(r"-m stages\.(\w+)", stage["cmd"]).group(1) for stage in stages.values()}
-    missing = sorted(s for s in scripts if not (REPO / "stages" / f"{s}.py").exists())
-    if missing:
-        pytest.skip(f"stage scripts not written yet: {missing}")
     from forcelang.simulate import simulate_study
 
     root = tmp_path_factory.mktemp("pipeline")
@@ -58,6 +59,9 @@ def project(tmp_path_factory) -> Path:
     trials = trials[trials.procedure == "phrase_to_force"]
 
     params = with_packaged_encoder(yaml.safe_load((root / "params.yaml").read_text()))
+    params["models"]["binary"]["DAE_B_SMALL"] = "dae"
+    params["DAE_B_SMALL"] = {**params["DAE_B"], "hidden": [32], "latent_dim": 4}
+    params["preprocess"].update(steps=STEPS, duration=DURATION)
     for model in MODELS[1:]:
         params[model]["epochs"] = 3
     params["eval"].update(settings=SETTINGS, workers=1)
@@ -71,7 +75,19 @@ def project(tmp_path_factory) -> Path:
     return root
 
 
+def test_every_stage_script_exists():
+    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    scripts = {re.search(r"-m stages\.(\w+)", stage["cmd"]).group(1) for stage in stages.values()}
+    assert scripts and all((REPO / "stages" / f"{s}.py").is_file() for s in scripts)
+
+
 def test_repro_writes_every_output(project):
+    from forcelang import io
+
+    profiles = io.load_npz(project / "data" / "processed" / "profiles.npz")
+    assert profiles["impulse"].shape[1] == 3 * STEPS and profiles["t"][-1] == pytest.approx(DURATION)
+    predictions = io.load_npz(project / "reports" / "eval" / "loso" / "DAE_B_SMALL" / "predictions.npz")
+    assert predictions["impulse"].shape[1] == 3 * STEPS
     reports = project / "reports"
     summary = json.loads((reports / "metrics.json").read_text())
     assert list(summary) == SETTINGS
@@ -101,12 +117,12 @@ def test_repro_writes_every_output(project):
 
 
 def test_one_settings_params_rerun_only_that_setting(project):
-    """Splits are one file per setting: a third in-distribution seed reruns that setting's splits, its five
+    """Splits are one file per setting: a third in-distribution seed reruns that setting's splits, its six
     evaluations and the report, and leaves the OOD and loso stages and the trained models alone."""
     params = yaml.safe_load((project / "params.yaml").read_text())
     params["eval"]["in_distribution"]["seeds"] = 3
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    evaluations = {f"evaluate_b@in_distribution-{m}" for m in ("SVM_KNN", "DMLP_B", "DAE_B")} | {
+    evaluations = {f"evaluate_b@in_distribution-{m}" for m in ("SVM_KNN", "DMLP_B", "DAE_B", "DAE_B_SMALL")} | {
         f"evaluate_s@in_distribution-{m}" for m in ("DMLP_S", "DAE_S")}
     assert stages_run(sh("dvc", "repro", cwd=project)) == {"splits@in_distribution", "report"} | evaluations
     results = pd.read_parquet(project / "reports" / "results.parquet")
@@ -123,7 +139,7 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     params["tracking"]["enabled"] = True
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     changed = set(json.loads(sh("dvc", "status", "--json", cwd=project)))
-    dae_s = {f"evaluate_s@{s}-DAE_S" for s in SETTINGS} | {"train@DAE_S"}
+    dae_s = {f"evaluate_s@{s}-DAE_S" for s in SETTINGS} | {"train_s@DAE_S"}
     # the report reads DAE_S.* too: its configuration section names every param that departs from the authors' code
     assert changed == dae_s | {"report"}
     uri = f"sqlite:///{project / 'mlflow.db'}"

@@ -19,8 +19,6 @@ from forcelang.preprocess import (
     resample_trial,
 )
 
-DIGITIZED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "digitized"
-
 
 def trial_row(participant: str, procedure: str, trial: int, t, fx, fy=None, fz=None, direction: str = "left") -> dict:
     n = len(t)
@@ -224,9 +222,8 @@ def read_raw_table(root: Path) -> pd.DataFrame:
     return pd.concat(tables, ignore_index=True)
 
 
-@pytest.mark.skipif(not DIGITIZED.is_dir(), reason="digitized data not present beside the repository")
-def test_digitized_data_resamples_to_finite_profiles():
-    table = read_raw_table(DIGITIZED)
+def test_digitized_data_resamples_to_finite_profiles(digitized):
+    table = read_raw_table(digitized)
     normalized, stats = normalize(table, procedures=["phrase_to_force", "force_to_phrase"], method="max_abs")
     impulse, force, _, index = profiles(normalized, stats=stats, duration=4.0, steps=256)
     assert impulse.shape == (654, 768) and len(index) == 654

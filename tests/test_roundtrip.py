@@ -7,8 +7,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from conftest import repo_params
 from forcelang import io, vocab
 from forcelang.models import make_model
+from forcelang.phrases import BinaryVector
 from forcelang.report import configuration, readme
 from forcelang.roundtrip import COLUMNS, cycle_table, markdown
 
@@ -30,8 +32,10 @@ def study(n: int = 72, seed: int = 0):
 
 def test_cycle_table_counts_the_phrases_that_come_back():
     impulse, phrases = study()
-    models = {"SVM_KNN": make_model("SVM_KNN", {}).fit(impulse, phrases),
-              "DMLP_B": make_model("DMLP_B", {"epochs": 2, "hidden": [8], "seed": 0}).fit(impulse, phrases)}
+    params, vectors = repo_params(epochs=2), BinaryVector.for_data("data_words", phrases)
+    params["DMLP_B"]["hidden"] = [8]
+    models = {name: make_model(params, name, phrase_vectors=vectors).fit(impulse, phrases)
+              for name in ("SVM_KNN", "DMLP_B")}
     distinct = sorted(set(phrases))
     table = cycle_table(models, distinct)
     assert list(table.columns) == COLUMNS and len(table) == 4

@@ -23,11 +23,13 @@ def index() -> pd.DataFrame:
     })
 
 
-def splits(index, **over):
-    kwargs = dict(settings=ALL, seed=0, in_distribution={"seeds": 3, "test_fraction": 0.1},
-                  ood_modifier={"words": "all"}, ood_direction={"words": "all"}, loso={"participants": "all"})
-    kwargs.update(over)
-    return make_splits(index, **kwargs)
+def splits(index, *, settings=ALL, seed=0, **over) -> dict[str, list[dict]]:
+    """``{setting: make_splits(...)}`` for ``settings``, each with its ``eval.<setting>`` options (``over`` replaces
+    one setting's)."""
+    options = dict(in_distribution={"seeds": 3, "test_fraction": 0.1}, ood_modifier={"words": "all"},
+                   ood_direction={"words": "all"}, loso={"participants": "all"})
+    options.update(over)
+    return {s: make_splits(index, s, seed=seed, options=options[s]) for s in settings}
 
 
 def test_stable_for_a_seed_and_seed_matters(index):
@@ -74,7 +76,6 @@ def test_listed_words_and_errors(index):
     with pytest.raises(ValueError, match="occur in no trial"):
         splits(index, ood_modifier={"words": ["softly"]})
     with pytest.raises(ValueError, match="empty train side"):
-        make_splits(index.assign(participant="p00"), settings=["loso"], seed=0, in_distribution={},
-                    ood_modifier={}, ood_direction={}, loso={"participants": "all"})
-    with pytest.raises(ValueError, match="unknown \\['bogus'\\]"):
-        splits(index, settings=["bogus"])
+        make_splits(index.assign(participant="p00"), "loso", seed=0, options={"participants": "all"})
+    with pytest.raises(ValueError, match="unknown 'loocv'"):
+        make_splits(index, "loocv", seed=0, options={})

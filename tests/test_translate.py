@@ -18,9 +18,9 @@ from typer.testing import CliRunner
 
 from forcelang import io, sbert
 from forcelang.cli import app
-from forcelang.models import make_model, save_model
+from forcelang.models import make_model, phrase_vectors, save_model
 from forcelang.models.training import set_threads
-from forcelang.phrases import PhraseTable, dataset_phrases
+from forcelang.phrases import PhraseTable, dataset_texts
 from forcelang.preprocess import normalize, profiles
 from forcelang.rawdata import RawDataError, load_raw
 from forcelang.simulate import simulate_study
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 #: A tiny configuration of the pipeline's networks: the round trip needs a working model, not the paper's size.
 #: ``slot_sum``: in 300 epochs DAE_B learns the phrases only with the slots' cross-entropies summed; the authors'
 #: ``vector_mean`` divides them by the vector length against a force MSE in N·s (1024 epochs in the paper's runs).
-TINY = {"epochs": 300, "hidden": [128, 64], "ce_scale": "slot_sum"}
+TINY = {"epochs": 300, "hidden": [128, 64]}
 
 
 @pytest.fixture(scope="module")
@@ -51,9 +51,13 @@ def project(tmp_path_factory: pytest.TempPathFactory) -> Path:
                                     steps=params["preprocess"]["steps"])
     phrases = list(zip(index["modifier"], index["direction"]))
     name = params["embed"]["sbert_model"]
-    table = PhraseTable.encode(sbert.load_encoder(name), extra_texts=dataset_phrases(index), model=sbert.model_id(name))
+    table = PhraseTable.encode(sbert.load_encoder(name), extra_texts=dataset_texts(index), model=sbert.model_id(name))
+    table.save_npz(root / params["paths"]["phrase_embeddings"])
+    params["DAE_B"]["ce_scale"] = "slot_sum"
     for model in ("DAE_S", "DAE_B"):
-        translator = make_model(model, {**params[model], **TINY}, phrase_table=table)
+        params[model].update(TINY)
+        vectors = phrase_vectors(params, model, phrases, root / params["paths"]["phrase_embeddings"])
+        translator = make_model(params, model, phrase_vectors=vectors)
         save_model(translator.fit(impulse, phrases), root / "models" / model)
     return root
 

@@ -1,80 +1,128 @@
-"""The five translators of SPEC §5 by name, and the two ways to get one: build from params or load from a folder.
+"""The translators ``params.yaml`` declares, and the two ways to get one: build from params or load from a folder.
 
-Where it sits: the ``train`` and ``evaluate`` stages call :func:`make_model` with a model's ``params.yaml`` section;
-``translate`` / ``describe`` call :func:`load_model` on ``models/<NAME>/``. ``*_S`` models need the ``PhraseTable``
-of the embed stage (``data/processed/phrase_embeddings.npz``) and keep a copy in their folder.
+``params.yaml``'s ``models`` section declares every translator once, as ``NAME: architecture`` under its phrase
+encoding::
+
+    models:
+      binary: {SVM_KNN: svm_knn, DMLP_B: dmlp, DAE_B: dae}   # the binary phrase vector (section `binary`)
+      sbert: {DMLP_S: dmlp, DAE_S: dae}                      # SBERT vectors of the embed stage's phrase table
+
+``NAME`` is the SPEC model name, its hyperparameter section in ``params.yaml``, its ``models/NAME/`` folder and its
+stages (``train_b@NAME``, ``evaluate_b@SETTING-NAME``; ``_s`` for SBERT). ``architecture`` names the module
+``forcelang/models/<architecture>.py``, whose ``MODEL`` class implements :class:`~forcelang.models.base.Translator`.
+``dvc.yaml``'s matrices, the stages, the round trip and the report all read the models from here.
+
+Where it sits: the ``train`` and ``evaluate`` stages call :func:`make_model`; ``translate`` / ``describe`` and the
+``roundtrip`` stage call :func:`load_model` on ``models/<NAME>/``.
 """
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
-from forcelang.models.base import Translator, read_config
-from forcelang.models.dae import DAE_B, DAE_S
-from forcelang.models.dmlp import DMLP_B, DMLP_S
-from forcelang.models.nets import TorchTranslator
-from forcelang.models.svm_knn import SvmKnn
+from forcelang.models.base import PhraseVectors, Translator, read_config
 from forcelang.phrases import BinaryVector, PhraseTable
+from forcelang.vocab import Phrase
 
-MODELS: dict[str, type[Translator]] = {
-    "SVM_KNN": SvmKnn,
-    "DMLP_B": DMLP_B,
-    "DMLP_S": DMLP_S,
-    "DAE_B": DAE_B,
-    "DAE_S": DAE_S,
-}
+ENCODINGS = ("binary", "sbert")
 
 
-def model_class(name: str) -> type[Translator]:
+@dataclass(frozen=True)
+class ModelSpec:
+    """One declared translator: its name, its architecture module and its phrase encoding."""
+
+    name: str
+    architecture: str
+    encoding: str
+
+
+def declared(params: Mapping[str, Any]) -> dict[str, ModelSpec]:
+    """Every model of ``params["models"]``, in the report's order: by architecture (in order of first
+    declaration), binary before SBERT -- SVM_KNN, DMLP_B, DMLP_S, DAE_B, DAE_S as shipped."""
+    section = params.get("models")
+    if not isinstance(section, Mapping) or not set(section) <= set(ENCODINGS):
+        raise ValueError(f"params.yaml: 'models' must map {' and '.join(ENCODINGS)} to {{NAME: architecture}}, "
+                         f"got {section!r}")
+    specs = [ModelSpec(str(name), str(arch), encoding)
+             for encoding in ENCODINGS for name, arch in (section.get(encoding) or {}).items()]
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"params.yaml: a model is declared twice under 'models': {names}")
+    missing = [n for n in names if not isinstance(params.get(n), Mapping)]
+    if missing:
+        raise ValueError(f"params.yaml: models {missing} are declared under 'models' but have no params section")
+    first = {}
+    for s in specs:
+        first.setdefault(s.architecture, len(first))
+    return {s.name: s for s in sorted(specs, key=lambda s: (first[s.architecture], ENCODINGS.index(s.encoding)))}
+
+
+def spec(params: Mapping[str, Any], name: str) -> ModelSpec:
+    models = declared(params)
+    if name not in models:
+        raise ValueError(f"unknown model {name!r}; params.yaml declares {', '.join(models)}")
+    return models[name]
+
+
+def architecture(module: str) -> type[Translator]:
+    """The ``MODEL`` class of ``forcelang/models/<module>.py``."""
     try:
-        return MODELS[name]
-    except KeyError:
-        raise ValueError(f"unknown model {name!r}; expected one of {', '.join(MODELS)}") from None
+        cls = importlib.import_module(f"forcelang.models.{module}").MODEL
+    except (ModuleNotFoundError, AttributeError):
+        raise ValueError(f"architecture {module!r}: expected forcelang/models/{module}.py defining MODEL") from None
+    return cls
 
 
-def make_model(
-    name: str,
-    params: Mapping[str, Any],
-    *,
-    phrase_table: PhraseTable | None = None,
-    binary: BinaryVector | None = None,
-    seed: int | None = None,
-    precision: str | None = None,
-) -> Translator:
-    """An unfitted ``name`` model from its params section (e.g. ``params["DAE_S"]``).
+def phrase_vectors(params: Mapping[str, Any], name: str, data_phrases: Sequence[Phrase],
+                   phrase_table: str | os.PathLike) -> PhraseVectors:
+    """How model ``name`` sees phrases: a binary model the vector ``binary.vector`` names over the words of
+    ``data_phrases`` (every trial of the data set, so that a held-out word keeps its slot, as in the authors' code);
+    an SBERT model the embed stage's table in the file ``phrase_table``."""
+    if spec(params, name).encoding == "binary":
+        return BinaryVector.from_params(params, data_phrases)
+    return PhraseTable.from_npz(phrase_table)
 
-    ``seed`` overrides ``params["seed"]`` (one seed per evaluation split); ``precision`` (``train.precision``:
-    ``fp32`` or ``bf16``) overrides ``params.get("precision")`` for the neural models. ``phrase_table`` is required
-    by the ``*_S`` models and ignored by the others; ``binary`` (the data set's binary phrase vector, see
-    :func:`binary_vector`) is used by the binary ones (``SVM_KNN``, ``*_B``), which otherwise build it from their
-    training phrases.
+
+def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVectors,
+               seed: int | None = None) -> Translator:
+    """An unfitted model ``name`` from its params section, ``train.precision`` for the neural ones, and its phrase
+    vectors (:func:`phrase_vectors`). ``seed`` overrides the section's ``seed`` (one seed per evaluation split).
+
+    The section must hold exactly the hyperparameters its architecture takes (``lambda`` is spelled ``lambda_`` in
+    Python): a missing or unknown key is a ``ValueError`` naming it.
     """
-    cls = model_class(name)
-    params = dict(params or {})
-    binary = binary if cls.phrase_encoding == "binary" else None
-    if not issubclass(cls, TorchTranslator):
-        return cls(**params, binary=binary)
-    if seed is not None:
-        params["seed"] = int(seed)
-    if precision is not None:
-        params["precision"] = precision
-    table = phrase_table if cls.phrase_encoding == "sbert" else None
-    return cls.from_params(params, phrase_table=table, binary=binary)
-
-
-def binary_vector(params: Mapping[str, Any], phrases) -> BinaryVector:
-    """The binary phrase vector that ``params["binary"]["vector"]`` names, over the words of ``phrases`` (every
-    trial of the data set, so that a held-out word keeps its slot, as in the authors' code)."""
-    return BinaryVector.from_params(params, phrases)
+    model = spec(params, name)
+    cls = architecture(model.architecture)
+    if (model.encoding == "binary") != isinstance(phrase_vectors, BinaryVector):
+        raise ValueError(f"{name} is declared under models.{model.encoding} but was given "
+                         f"{type(phrase_vectors).__name__} phrase vectors")
+    kwargs = {("lambda_" if k == "lambda" else k): v for k, v in params[name].items()}
+    taken = {k: p for k, p in inspect.signature(cls.__init__).parameters.items()
+             if k not in ("self", "name", "phrase_vectors")}
+    if "precision" in taken:
+        kwargs["precision"] = params["train"]["precision"]
+    if seed is not None and "seed" in taken:
+        kwargs["seed"] = int(seed)
+    unknown = sorted(set(kwargs) - set(taken))
+    missing = sorted(k for k, p in taken.items() if p.default is inspect.Parameter.empty and k not in kwargs)
+    if unknown or missing:
+        raise ValueError(f"params.yaml section {name} (architecture {model.architecture}): "
+                         + "; ".join(s for s in (f"unknown keys {unknown}" if unknown else "",
+                                                 f"missing keys {missing}" if missing else "") if s)
+                         + f"; it takes {sorted(k for k in taken if k != 'precision')}")
+    return cls(name=name, phrase_vectors=phrase_vectors, **kwargs)
 
 
 def load_model(path: str | os.PathLike) -> Translator:
-    """The fitted model saved in folder ``path`` (its class is named in ``config.json``)."""
-    return model_class(read_config(path)["name"]).load(path)
+    """The fitted model saved in folder ``path`` (its architecture is named in ``config.json``)."""
+    return architecture(read_config(path)["architecture"]).load(path)
 
 
 def save_model(model: Translator, path: str | os.PathLike) -> Path:
@@ -95,4 +143,5 @@ def save_model(model: Translator, path: str | os.PathLike) -> Path:
     return path
 
 
-__all__ = ["MODELS", "Translator", "binary_vector", "load_model", "make_model", "model_class", "save_model"]
+__all__ = ["ENCODINGS", "ModelSpec", "Translator", "architecture", "declared", "load_model", "make_model",
+           "phrase_vectors", "save_model", "spec"]

@@ -1,90 +1,96 @@
-"""DMLP_B and DMLP_S (SPEC §5): two independent MLPs, one per translation direction, with no shared latent.
+"""DMLP (SPEC §5; DMLP_B, DMLP_S): two independent MLPs, one per translation direction, with no shared latent.
 
-Networks (``hidden = [512, 128]``, none on the output), as the authors' ``MLPModel``::
+Nets (``hidden = [512, 128]``, nothing on the output; ``F = 3 * steps``, ``P`` = the binary vector's length or the
+SBERT dimension), as the authors' ``MLPModel``::
 
-    force -> phrase: 768 -> 512 -> 128 -> P    SiLU (``activation_force_to_phrase``), dropout ``dropout_force_to_phrase`` (0)
-    phrase -> force: P -> 512 -> 128 -> 768    ReLU, dropout ``dropout_phrase_to_force`` (0.1) after each hidden layer
+    force_to_phrase: F -> 512 -> 128 -> P    SiLU (``activation_force_to_phrase``), dropout ``dropout_force_to_phrase`` (0)
+    phrase_to_force: P -> 512 -> 128 -> F    ReLU, dropout ``dropout_phrase_to_force`` (0.1) after each hidden layer
 
-``P`` = the binary vector's length (outputs are per-slot logits, loss the softmax cross-entropy scaled by
-``ce_scale``) or the SBERT dimension (loss MSE). The force -> phrase net sees force inputs multiplied by
-``U(1 - noise, 1 + noise)`` each epoch; the phrase -> force net is scored by MSE against the clean profile. Both nets
-train in one loop on the sum of their losses, which is the same as training them apart: they share no parameter and
-Adam's update is per parameter.
+Loss per epoch (full batch), :meth:`DMLP.dmlp_loss`: ``err(force_to_phrase(noisy x_f), x_p) +
+mse(phrase_to_force(x_p), x_f)``; ``err`` is the phrase codec's error (``phrase_codecs.py``) and the force inputs are
+multiplied by ``U(1 - noise, 1 + noise)`` each epoch. Both nets train in one loop on the sum of their losses, which
+is the same as training them apart: they share no parameter and Adam's update is per parameter.
 """
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import os
+from typing import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+from torch import nn
 
-from forcelang.models import base, losses, training
-from forcelang.models.nets import MLP, TorchTranslator
+from forcelang.models import base, training
+from forcelang.models.phrase_codecs import phrase_codec
 from forcelang.vocab import Phrase
 
 
-class _DMLP(TorchTranslator):
-    DEFAULTS = {
-        "hidden": [512, 128],
-        "activation_force_to_phrase": "silu",
-        "dropout_force_to_phrase": 0.0,
-        "dropout_phrase_to_force": 0.1,
-        "ce_scale": "vector_mean",
-        "epochs": 1024,
-        "lr": 1e-3,
-        "noise": 0.05,
-        "seed": 0,
-        "precision": "fp32",
-    }
+class DMLPNets(nn.Module):
+    def __init__(self, force_dim: int, phrase_dim: int, *, hidden: Sequence[int], activation_force_to_phrase: str,
+                 dropout_force_to_phrase: float, dropout_phrase_to_force: float) -> None:
+        super().__init__()
+        self.force_to_phrase = training.mlp([force_dim, *hidden, phrase_dim], activation=activation_force_to_phrase,
+                                            dropout=dropout_force_to_phrase)
+        self.phrase_to_force = training.mlp([phrase_dim, *hidden, force_dim], dropout=dropout_phrase_to_force)
 
-    def _build(self, phrase_dim: int) -> torch.nn.Module:
-        hidden = [int(h) for h in self.params["hidden"]]
-        return torch.nn.ModuleDict(
-            {
-                "force_to_phrase": MLP(
-                    [base.FORCE_DIM, *hidden, phrase_dim], activation=str(self.params["activation_force_to_phrase"])
-                ),
-                "phrase_to_force": MLP([phrase_dim, *hidden, base.FORCE_DIM]),
-            }
-        )
 
-    def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "_DMLP":
+class DMLP(base.Translator):
+    """Direct MLPs; ``phrase_vectors`` makes it DMLP_B (a ``BinaryVector``) or DMLP_S (a ``PhraseTable``)."""
+
+    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[int],
+                 activation_force_to_phrase: str, dropout_force_to_phrase: float, dropout_phrase_to_force: float,
+                 epochs: int, lr: float, noise: float, seed: int, precision: str, ce_scale: str | None = None) -> None:
+        if activation_force_to_phrase not in training.ACTIVATIONS:
+            raise ValueError(f"{name}.activation_force_to_phrase must be one of {', '.join(training.ACTIVATIONS)}, "
+                             f"got {activation_force_to_phrase!r}")
+        self.name, self.phrase_vectors = name, phrase_vectors
+        self.params = dict(hidden=[int(h) for h in hidden], activation_force_to_phrase=activation_force_to_phrase,
+                           dropout_force_to_phrase=float(dropout_force_to_phrase),
+                           dropout_phrase_to_force=float(dropout_phrase_to_force), epochs=int(epochs), lr=float(lr),
+                           noise=float(noise), seed=int(seed), precision=precision, ce_scale=ce_scale)
+        self.codec = phrase_codec(phrase_vectors, ce_scale)
+
+    def _nets(self, force_dim: int) -> DMLPNets:
         p = self.params
-        fit = self._fit_inputs(impulse, phrases)
-        x_f, x_p, t_p, codec, n = fit.x_f, fit.x_p, fit.t_p, fit.codec, len(fit.x_f)
-        f2p, p2f = fit.nets["force_to_phrase"], fit.nets["phrase_to_force"]
-        noise = training.Noise(x_f.shape, float(p["noise"]), fit.gen)
-        drop_f = training.DropoutMasks([(n, h) for h in f2p.hidden_sizes], float(p["dropout_force_to_phrase"]), fit.gen)
-        drop_p = training.DropoutMasks([(n, h) for h in p2f.hidden_sizes], float(p["dropout_phrase_to_force"]), fit.gen)
+        return DMLPNets(force_dim, self.codec.dim, hidden=p["hidden"],
+                        activation_force_to_phrase=p["activation_force_to_phrase"],
+                        dropout_force_to_phrase=p["dropout_force_to_phrase"],
+                        dropout_phrase_to_force=p["dropout_phrase_to_force"])
 
-        def epoch_loss() -> torch.Tensor:
-            phrase_out = f2p(noise(x_f), drop_f.draw()).float()
-            force_out = p2f(x_p, drop_p.draw()).float()
-            return codec.error(phrase_out, t_p) + losses.mse(force_out, x_f)
+    def dmlp_loss(self, nets: DMLPNets, x_f: torch.Tensor, x_p: torch.Tensor, t_p: torch.Tensor) -> torch.Tensor:
+        phrase_out = nets.force_to_phrase(training.multiplicative_noise(x_f, self.params["noise"])).float()
+        force_out = nets.phrase_to_force(x_p).float()  # bf16 autocast outputs back to fp32
+        return self.codec.error(phrase_out, t_p) + F.mse_loss(force_out, x_f)
 
-        self._train(fit, epoch_loss, progress=progress)
+    def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "DMLP":
+        impulse, phrases = base.check_pairs(impulse, phrases)
+        x_f, x_p, t_p = torch.from_numpy(impulse), self.codec.encode(phrases), self.codec.targets(phrases)
+        p = self.params
+        with training.seeded(p["seed"]):
+            nets = self._nets(x_f.shape[1])
+            self.loss_ = training.fit_full_batch(
+                nets, lambda: self.dmlp_loss(nets, x_f, x_p, t_p), epochs=p["epochs"], lr=p["lr"],
+                precision=p["precision"], progress=progress, desc=self.name)
+        self.nets_, self.force_dim_, self.n_train_ = nets, x_f.shape[1], len(x_f)
         return self
 
     def force_to_phrase(self, impulse: np.ndarray) -> list[Phrase]:
-        self._check_fitted()
-        x = torch.from_numpy(base.check_impulse(impulse))
-        return self._codec().decode(self._predict(self.nets_["force_to_phrase"], x))
+        base.check_fitted(self)
+        x = torch.from_numpy(base.check_impulse(impulse, force_dim=self.force_dim_))
+        return self.codec.decode(training.predict(self.nets_.force_to_phrase, x).numpy())
 
     def phrase_to_force(self, phrases: Sequence[Phrase]) -> np.ndarray:
-        self._check_fitted()
-        return self._predict(self.nets_["phrase_to_force"], self._codec().encode(phrases))
+        base.check_fitted(self)
+        return training.predict(self.nets_.phrase_to_force, self.codec.encode(phrases)).numpy()
+
+    def save(self, path: str | os.PathLike) -> None:
+        training.save_fitted(self, path, architecture="dmlp")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "DMLP":
+        return training.load_fitted(cls, path)
 
 
-class DMLP_B(_DMLP):
-    """Direct MLPs on the binary phrase vector."""
-
-    name = "DMLP_B"
-    phrase_encoding = "binary"
-
-
-class DMLP_S(_DMLP):
-    """Direct MLPs on SBERT phrase vectors (dimension from the PhraseTable)."""
-
-    name = "DMLP_S"
-    phrase_encoding = "sbert"
+MODEL = DMLP  # the translator ``architecture: dmlp`` names in params.yaml's ``models``

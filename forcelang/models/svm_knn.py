@@ -1,4 +1,5 @@
-"""SVM_KNN, the paper's non-neural baseline (SPEC §5), as the authors' ``SVMKNNModel`` by default.
+"""SVM_KNN (architecture ``svm_knn``), the paper's non-neural baseline (SPEC §5), as the authors' ``SVMKNNModel``
+by default.
 
 force -> phrase: the final impulse J(T) in R^3 feeds one RBF SVC (``C``, ``gamma``) per slot of the binary phrase
 vector, predicting the slot's word label code (the authors' ``MultiOutputClassifier(SVC(C=32))``).
@@ -14,7 +15,7 @@ phrase -> force (``knn``):
 
 The profile is the straight line from 0 to J(T) (``ramp``): ``linspace`` = ``J(T) * i / (steps - 1)`` (the authors'
 ``np.linspace(0, J, 256)``), or ``cumulative`` = ``J(T) * (i + 1) / steps`` (the rectangle-rule impulse of a
-constant force).
+constant force); ``steps`` is that of the profiles the model was fitted on.
 
 Saved as ``model.skops`` (loaded with an allow-list of sklearn / numpy types, never arbitrary pickle) and
 ``config.json`` (name, params, the binary vector, library versions).
@@ -24,15 +25,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 from sklearn.neighbors import NearestNeighbors
 from sklearn.svm import SVC
 
 from forcelang import io
-from forcelang.models.base import Translator, library_versions, read_config, write_config
+from forcelang.models import base
 from forcelang.phrases import BinaryVector
+from forcelang.preprocess import final_impulse
 from forcelang.vocab import Phrase
 
 _WEIGHTS = "model.skops"
@@ -59,17 +61,6 @@ _TRUSTED_TYPES = frozenset(
 )
 
 
-def final_impulse(impulse: np.ndarray, steps: int) -> np.ndarray:
-    """J(T) (n, 3) of flattened impulse profiles (n, 3 * steps) laid out as [Jx, Jy, Jz]."""
-    impulse = np.asarray(impulse)
-    if impulse.ndim != 2 or impulse.shape[1] != 3 * steps:
-        raise ValueError(f"impulse must have shape (n, {3 * steps}) = [Jx, Jy, Jz] per trial, got {impulse.shape}")
-    if not np.all(np.isfinite(impulse)):
-        bad = int(np.flatnonzero(~np.all(np.isfinite(impulse), axis=1))[0])
-        raise ValueError(f"impulse: row {bad} holds a NaN or infinite value")
-    return impulse.reshape(len(impulse), 3, steps)[:, :, -1].astype(np.float64)
-
-
 def _fit_slot(x: np.ndarray, y: np.ndarray, *, C: float, gamma: str | float) -> SVC | int:
     classes = np.unique(y)
     if len(classes) == 1:
@@ -83,109 +74,78 @@ def _predict_slot(model: SVC | int, x: np.ndarray) -> np.ndarray:
     return model.predict(x).astype(np.int64)
 
 
-class SvmKnn(Translator):
+class SVMKNN(base.Translator):
     """RBF SVC per phrase slot on J(T) for force -> phrase; k-NN + linear ramp for phrase -> force."""
 
-    name = "SVM_KNN"
-    phrase_encoding = "binary"
-
-    def __init__(
-        self,
-        *,
-        C: float = 32.0,
-        gamma: str | float = "scale",
-        knn: str = "nearest_trials",
-        k: int = 1,
-        ramp: str = "linspace",
-        steps: int = 256,
-        binary: BinaryVector | None = None,
-    ) -> None:
-        if k < 1:
-            raise ValueError(f"SVM_KNN.k must be >= 1, got {k}")
+    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, C: float, gamma: str | float, knn: str,
+                 k: int, ramp: str) -> None:
+        if not isinstance(phrase_vectors, BinaryVector):
+            raise ValueError(f"{name}: the svm_knn architecture works on the binary phrase vector's label codes; "
+                             "declare it under models.binary in params.yaml")
+        if int(k) < 1:
+            raise ValueError(f"{name}.k must be >= 1, got {k}")
         if knn not in KNN_METHODS:
-            raise ValueError(f"SVM_KNN.knn must be one of {', '.join(KNN_METHODS)}, got {knn!r}")
+            raise ValueError(f"{name}.knn must be one of {', '.join(KNN_METHODS)}, got {knn!r}")
         if ramp not in RAMPS:
-            raise ValueError(f"SVM_KNN.ramp must be one of {', '.join(RAMPS)}, got {ramp!r}")
-        self.C = float(C)
-        self.gamma = gamma
-        self.knn = knn
-        self.k = int(k)
-        self.ramp = ramp
-        self.steps = int(steps)
-        #: The slots' word list; None until fit (then the training phrases' ``data_words``).
-        self.binary = binary
+            raise ValueError(f"{name}.ramp must be one of {', '.join(RAMPS)}, got {ramp!r}")
+        self.name, self.phrase_vectors = name, phrase_vectors
+        self.params = {"C": float(C), "gamma": gamma, "knn": knn, "k": int(k), "ramp": ramp}
 
-    @property
-    def params(self) -> dict[str, Any]:
-        return {"C": self.C, "gamma": self.gamma, "knn": self.knn, "k": self.k, "ramp": self.ramp,
-                "steps": self.steps}
-
-    @property
-    def config(self) -> dict[str, Any]:
-        config = {
-            "name": self.name,
-            "phrase_encoding": self.phrase_encoding,
-            "params": self.params,
-            "versions": library_versions(),
-        }
-        if self.binary is not None:
-            config["binary"] = self.binary.config
-        return config
-
-    def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "SvmKnn":
+    def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "SVMKNN":
         # progress: nothing iterates long enough here to deserve a bar.
-        x = final_impulse(impulse, self.steps)
-        phrases = [tuple(p) for p in phrases]
-        if len(x) != len(phrases) or len(x) == 0:
-            raise ValueError(
-                f"fit: {len(x)} impulse rows but {len(phrases)} phrases; expected one phrase per row, at least one"
-            )
-        if self.binary is None:
-            self.binary = BinaryVector.for_data("data_words", phrases)
-        codes = self.binary.training_codes(phrases)
-        self.modifier_ = _fit_slot(x, codes[:, 0], C=self.C, gamma=self.gamma)
-        self.direction_ = _fit_slot(x, codes[:, 1], C=self.C, gamma=self.gamma)
-        if self.knn == "nearest_trials":
+        impulse, phrases = base.check_pairs(impulse, phrases)
+        x, p, binary = final_impulse(impulse), self.params, self.phrase_vectors
+        codes = binary.training_codes(phrases)
+        self.modifier_ = _fit_slot(x, codes[:, 0], C=p["C"], gamma=p["gamma"])
+        self.direction_ = _fit_slot(x, codes[:, 1], C=p["C"], gamma=p["gamma"])
+        if p["knn"] == "nearest_trials":
             self.phrase_codes_, self.phrase_final_ = codes.astype(np.float64), x
         else:
             # k-NN over distinct training phrases, each standing for the mean J(T) of its trials.
-            self.phrase_codes_, inverse = np.unique(self.binary.encode(phrases), axis=0, return_inverse=True)
+            self.phrase_codes_, inverse = np.unique(binary.encode(phrases), axis=0, return_inverse=True)
             inverse = inverse.reshape(-1)
             sums = np.zeros((len(self.phrase_codes_), 3))
             np.add.at(sums, inverse, x)
             self.phrase_final_ = sums / np.bincount(inverse)[:, None]
+        self.force_dim_ = impulse.shape[1]
         return self
 
     def force_to_phrase(self, impulse: np.ndarray) -> list[Phrase]:
-        x = final_impulse(impulse, self.steps)
+        base.check_fitted(self)
+        x = final_impulse(base.check_impulse(impulse, force_dim=self.force_dim_))
         codes = np.stack([_predict_slot(self.modifier_, x), _predict_slot(self.direction_, x)], axis=1)
-        return self.binary.phrases_from_codes(codes)
+        return self.phrase_vectors.phrases_from_codes(codes)
 
     def predict_final(self, phrases: Sequence[Phrase]) -> np.ndarray:
         """J(T) (n, 3) of each phrase, by the ``knn`` method."""
-        if self.knn == "nearest_trials":
-            neighbours = NearestNeighbors(n_neighbors=min(self.k, len(self.phrase_codes_)))
+        base.check_fitted(self)
+        k, binary = self.params["k"], self.phrase_vectors
+        if self.params["knn"] == "nearest_trials":
+            neighbours = NearestNeighbors(n_neighbors=min(k, len(self.phrase_codes_)))
             neighbours.fit(self.phrase_codes_)
-            _, idx = neighbours.kneighbors(self.binary.codes(phrases).astype(np.float64))
+            _, idx = neighbours.kneighbors(binary.codes(phrases).astype(np.float64))
             return self.phrase_final_[idx].mean(axis=1)
-        codes = self.binary.encode(phrases).astype(np.float64)
+        codes = binary.encode(phrases).astype(np.float64)
         ref = self.phrase_codes_.astype(np.float64)
         # Squared distance of one-hot codes = 2 x number of differing slots, so it is exact in float.
         d2 = (codes**2).sum(1)[:, None] + (ref**2).sum(1)[None, :] - 2.0 * codes @ ref.T
-        kth = np.sort(d2, axis=1)[:, min(self.k, len(ref)) - 1]
+        kth = np.sort(d2, axis=1)[:, min(k, len(ref)) - 1]
         chosen = d2 <= kth[:, None]
         return (chosen @ self.phrase_final_) / chosen.sum(1, keepdims=True)
 
     def phrase_to_force(self, phrases: Sequence[Phrase]) -> np.ndarray:
-        if self.ramp == "linspace":
-            ramp = np.linspace(0.0, 1.0, self.steps)
+        base.check_fitted(self)
+        steps = self.force_dim_ // 3
+        if self.params["ramp"] == "linspace":
+            ramp = np.linspace(0.0, 1.0, steps)
         else:
-            ramp = np.arange(1, self.steps + 1, dtype=np.float64) / self.steps
+            ramp = np.arange(1, steps + 1, dtype=np.float64) / steps
         profiles = self.predict_final(phrases)[:, :, None] * ramp[None, None, :]
-        return profiles.reshape(len(profiles), 3 * self.steps).astype(np.float32)
+        return profiles.reshape(len(profiles), 3 * steps).astype(np.float32)
 
     # ---- files
     def save(self, path: str | os.PathLike) -> None:
+        base.check_fitted(self)
         folder = Path(path)
         folder.mkdir(parents=True, exist_ok=True)
         state = {
@@ -198,12 +158,12 @@ class SvmKnn(Translator):
 
         with io.atomic_path(folder / _WEIGHTS) as tmp:
             skops.io.dump(state, tmp)
-        write_config(folder, self.config)
+        base.save_config(self, folder, architecture="svm_knn", params=self.params, force_dim=self.force_dim_)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "SvmKnn":
+    def load(cls, path: str | os.PathLike) -> "SVMKNN":
         folder = Path(path)
-        config = read_config(folder, expect=cls.name)
+        config = base.read_config(folder)
         weights = folder / _WEIGHTS
         import skops.io
 
@@ -212,11 +172,13 @@ class SvmKnn(Translator):
         if refused:
             raise ValueError(f"{weights}: refusing to load types outside the SVM_KNN allow-list: {refused}")
         state = skops.io.load(weights, trusted=untrusted)
-        if "binary" not in config:
-            raise ValueError(f"{folder / 'config.json'}: an SVM_KNN config must hold its binary vector ('binary')")
-        model = cls(**config["params"], binary=BinaryVector.from_config(config["binary"]))
+        model = cls(name=config["name"], phrase_vectors=base.load_phrase_vectors(folder, config), **config["params"])
         model.modifier_ = state["modifier"]
         model.direction_ = state["direction"]
         model.phrase_codes_ = state["phrase_codes"]
         model.phrase_final_ = state["phrase_final"]
+        model.force_dim_ = int(config["force_dim"])
         return model
+
+
+MODEL = SVMKNN  # the translator ``architecture: svm_knn`` names in params.yaml's ``models``

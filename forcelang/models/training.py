@@ -1,25 +1,63 @@
-"""The full-batch training loop shared by DMLP and DAE, with its seeding, threads, noise and dropout buffers.
+"""What the two neural architectures (DMLP, DAE) share: the MLP, the seeded full-batch Adam loop, the input noise,
+and their files (``weights.safetensors`` + ``config.json``).
 
-Where it sits: ``dmlp.py`` and ``dae.py`` describe one epoch's loss as a closure and hand it to :func:`train`; the
-stages call :func:`set_threads` once from ``train.threads``. Speed matters (a grid runs hundreds of 1024-epoch fits
-on one thread per process), so the per-epoch work avoids Python-side cost: random noise and dropout masks are drawn
-in place into buffers allocated once, Adam is the fused implementation, gradients are dropped rather than zeroed,
-and the loss is read back only when the progress bar updates (every 16 epochs). Every random draw comes from one
-local ``torch.Generator`` seeded by the model's ``seed``, so a fit never touches (or depends on) global RNG state.
+Where it sits: ``dmlp.py`` and ``dae.py`` build their nets from :func:`mlp`, describe one epoch's loss as a closure
+and hand it to :func:`fit_full_batch`; the stages call :func:`set_threads` once from ``train.threads``. Everything
+here is standard torch (``nn.Linear`` with its default init, ``nn.Dropout``, fused ``Adam``); a fit draws every
+random number (init, noise, dropout) from torch's generator seeded with the model's ``seed`` inside
+:func:`seeded`, which restores the caller's random state afterwards.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
-from typing import Callable, Iterable, Sequence
+import os
+from itertools import pairwise
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
 
 import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
 
+from forcelang.models import base
 from forcelang.progress import bar
 
 PRECISIONS = ("fp32", "bf16")
-BAR_EVERY = 16  # epochs between progress-bar updates (each reads the loss back)
+ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "silu": nn.SiLU}
+WEIGHTS_FILE = "weights.safetensors"
+BAR_EVERY = 16  # epochs between progress-bar updates (each reads the loss back, a sync point)
+
+
+def mlp(sizes: Sequence[int], *, activation: str = "relu", dropout: float = 0.0) -> nn.Sequential:
+    """``Linear(sizes[0], sizes[1]) -> activation -> Dropout -> ... -> Linear(sizes[-2], sizes[-1])``: the activation
+    and dropout follow every hidden layer, never the output (``nn.Sequential(Linear, ReLU, Dropout, ...)`` as the
+    authors' code)."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {activation!r}")
+    if not 0.0 <= float(dropout) < 1.0:
+        raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+    layers: list[nn.Module] = []
+    for a, b in pairwise(int(s) for s in sizes):
+        layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
+        if dropout:
+            layers.append(nn.Dropout(float(dropout)))
+    return nn.Sequential(*layers[: -2 if dropout else -1])  # the output layer has neither
+
+
+def multiplicative_noise(x: torch.Tensor, level: float) -> torch.Tensor:
+    """``x * U(1 - level, 1 + level)`` element-wise (the force inputs' augmentation, redrawn every epoch)."""
+    if level <= 0:
+        return x
+    return x * torch.empty_like(x).uniform_(1.0 - level, 1.0 + level)
+
+
+@contextlib.contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Run a fit on torch's CPU generator seeded with ``seed``; the caller's random state is restored afterwards."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        yield
 
 
 def set_threads(n: int) -> None:
@@ -33,83 +71,8 @@ def set_threads(n: int) -> None:
         torch.set_num_interop_threads(n)
 
 
-def generator(seed: int) -> torch.Generator:
-    """A CPU generator for every random draw of one fit (init, noise, dropout)."""
-    return torch.Generator().manual_seed(int(seed))
-
-
-class _Lanes:
-    """Uniform random 16-bit integers, four per 64-bit Mersenne-Twister draw.
-
-    Why: a float ``uniform_`` / ``bernoulli_`` costs one draw and a conversion per element, which made noise and
-    dropout ~12 % of a DAE epoch; four lanes per draw and integer-to-float arithmetic cost a fraction of that.
-    """
-
-    def __init__(self, numel: int, gen: torch.Generator) -> None:
-        self._gen = gen
-        self._bits = torch.empty((numel + 3) // 4, dtype=torch.int64)
-        self.lanes = self._bits.view(torch.int16)[:numel]  # signed, uniform on [-32768, 32767]
-
-    def draw(self) -> torch.Tensor:
-        self._bits.random_(-(2**63), 2**63 - 1, generator=self._gen)
-        return self.lanes
-
-
-class Noise:
-    """Multiplicative input noise: ``x * U(1 - level, 1 + level)`` element-wise, redrawn on each call.
-
-    The uniform factor is quantised to 65536 evenly spaced values ``1 + level * (k + 0.5) / 32768``, k a random
-    16-bit integer (a step of 1.5e-6 for level 0.05), symmetric about 1.
-    """
-
-    def __init__(self, shape: Sequence[int], level: float, gen: torch.Generator) -> None:
-        self._level = float(level)
-        self._shape = tuple(int(d) for d in shape)
-        if self._level > 0:
-            self._lanes = _Lanes(math.prod(self._shape), gen)
-            self._buf = torch.empty(self._shape)
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if self._level <= 0:
-            return x
-        step = self._level / 32768
-        factor = self._buf.view(-1).copy_(self._lanes.draw()).mul_(step).add_(1.0 + 0.5 * step)
-        return x * factor.view(self._shape)
-
-
-class DropoutMasks:
-    """Inverted-dropout masks (0 or ``1 / keep``) for a fixed set of activation shapes, redrawn in place.
-
-    Drawn from 16-bit lanes (see :class:`_Lanes`), each kept when below ``round(keep * 2**16)``: the keep
-    probability is ``round(keep * 65536) / 65536`` (0.899994 for dropout 0.1) and the scale its exact inverse, so
-    the masks stay unbiased.
-    """
-
-    def __init__(self, shapes: Iterable[Sequence[int]], p: float, gen: torch.Generator) -> None:
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {p}")
-        self._masks: list[torch.Tensor] | None = None
-        if p == 0:
-            return
-        shapes = [tuple(int(d) for d in s) for s in shapes]
-        sizes = [math.prod(s) for s in shapes]
-        kept = round((1.0 - float(p)) * 65536)
-        self._threshold = kept - 32768
-        self._scale = 65536 / kept
-        self._lanes = _Lanes(sum(sizes), gen)
-        self._flat = torch.empty(sum(sizes))
-        self._masks = [m.view(s) for m, s in zip(torch.split(self._flat, sizes), shapes)]
-
-    def draw(self) -> list[torch.Tensor] | None:
-        """Fresh masks (``None`` when ``p == 0``). The previous epoch's graph is freed by then, so reuse is safe."""
-        if self._masks is None:
-            return None
-        torch.lt(self._lanes.draw(), self._threshold, out=self._flat).mul_(self._scale)
-        return self._masks
-
-
-def train(
-    module: torch.nn.Module,
+def fit_full_batch(
+    nets: nn.Module,
     epoch_loss: Callable[[], torch.Tensor],
     *,
     epochs: int,
@@ -127,16 +90,13 @@ def train(
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if int(epochs) < 1:
         raise ValueError(f"epochs must be a positive integer, got {epochs}")
-    module.train()
-    optimizer = torch.optim.Adam(module.parameters(), lr=float(lr), fused=True)
-    autocast = (
-        (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if precision == "bf16" else contextlib.nullcontext
-    )
-    kwargs = {} if progress else {"disable": True}
+    nets.train()
+    optimizer = torch.optim.Adam(nets.parameters(), lr=float(lr), fused=True)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
     loss = torch.zeros(())
-    with bar(total=int(epochs), desc=desc, unit="epoch", **kwargs) as pbar:
+    with bar(total=int(epochs), desc=desc, unit="epoch", disable=None if progress else True) as pbar:
         for epoch in range(1, int(epochs) + 1):
-            with autocast():
+            with autocast:
                 loss = epoch_loss()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -144,5 +104,41 @@ def train(
             if progress and (epoch % BAR_EVERY == 0 or epoch == epochs):
                 pbar.set_postfix(loss=f"{loss.item():.4g}", refresh=False)
                 pbar.update(epoch - pbar.n)
-    module.eval()
+    nets.eval()
     return float(loss.detach())
+
+
+def predict(net: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> "torch.Tensor":
+    """``net(x)`` without gradients (the nets are in eval mode after a fit: no dropout)."""
+    with torch.inference_mode():
+        return net(x).float()
+
+
+def save_weights(nets: nn.Module, path: str | os.PathLike) -> None:
+    state = {k: v.detach().contiguous() for k, v in nets.state_dict().items()}
+    save_file(state, str(Path(path) / WEIGHTS_FILE))
+
+
+def load_weights(nets: nn.Module, path: str | os.PathLike) -> nn.Module:
+    """``nets`` (built with the saved sizes) holding the weights of folder ``path``, in eval mode."""
+    nets.load_state_dict(load_file(str(Path(path) / WEIGHTS_FILE)))
+    return nets.eval()
+
+
+def save_fitted(model: base.Translator, path: str | os.PathLike, *, architecture: str) -> None:
+    """Save a fitted DMLP or DAE (``nets_``, ``params``, ``force_dim_``, ``n_train_``, ``loss_``) into folder
+    ``path``: ``weights.safetensors`` + ``config.json`` (+ ``phrase_table.npz`` for an SBERT model)."""
+    base.check_fitted(model)
+    Path(path).mkdir(parents=True, exist_ok=True)
+    save_weights(model.nets_, path)
+    base.save_config(model, path, architecture=architecture, params=model.params, force_dim=model.force_dim_,
+                     n_train=model.n_train_, final_loss=model.loss_)
+
+
+def load_fitted(cls: type[base.Translator], path: str | os.PathLike) -> base.Translator:
+    """The ``cls`` model :func:`save_fitted` wrote into folder ``path``; predicts exactly as the saved one."""
+    config = base.read_config(path)
+    model = cls(name=config["name"], phrase_vectors=base.load_phrase_vectors(path, config), **config["params"])
+    model.nets_ = load_weights(model._nets(int(config["force_dim"])), path)
+    model.force_dim_, model.n_train_, model.loss_ = int(config["force_dim"]), config["n_train"], config["final_loss"]
+    return model

@@ -1,0 +1,87 @@
+"""The pieces the neural architectures share: the MLP, the seeded loop, the input noise, the files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import repo_params, synthetic_study
+from forcelang.models import load_model, make_model, save_model
+from forcelang.models.training import fit_full_batch, mlp, multiplicative_noise, seeded, set_threads
+from forcelang.phrases import BinaryVector
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> None:
+    set_threads(1)
+
+
+def test_mlp_puts_activation_and_dropout_after_hidden_layers_only() -> None:
+    net = mlp([8, 4, 2], activation="silu", dropout=0.25)
+    assert [type(m).__name__ for m in net] == ["Linear", "SiLU", "Dropout", "Linear"]
+    assert [type(m).__name__ for m in mlp([8, 4, 4, 2])] == ["Linear", "ReLU", "Linear", "ReLU", "Linear"]
+    with pytest.raises(ValueError, match="activation"):
+        mlp([2, 2], activation="tanh")
+
+
+def test_noise_is_a_uniform_factor_around_one() -> None:
+    with seeded(0):
+        factor = multiplicative_noise(torch.ones(400, 768), 0.05)
+    assert 0.95 <= factor.min() and factor.max() <= 1.05
+    assert abs(factor.mean().item() - 1.0) < 1e-3
+    assert abs(factor.std().item() - 0.05 / np.sqrt(3)) < 1e-3  # the standard deviation of U(-a, a) is a / sqrt(3)
+    assert multiplicative_noise(torch.ones(2, 2), 0.0).eq(1).all()
+
+
+def test_seeded_draws_repeat_and_leave_the_callers_random_state_alone() -> None:
+    torch.manual_seed(123)
+    expected_next = torch.rand(3)
+    torch.manual_seed(123)
+    with seeded(7):
+        a = torch.rand(3)
+    with seeded(7):
+        b = torch.rand(3)
+    assert torch.equal(a, b)
+    assert torch.equal(torch.rand(3), expected_next)
+
+
+def test_fit_full_batch_lowers_the_loss_and_rejects_bad_settings() -> None:
+    with seeded(0):
+        net = mlp([4, 8, 1])
+        x, y = torch.randn(64, 4), torch.randn(64, 1)
+        first = torch.nn.functional.mse_loss(net(x), y).item()
+        last = fit_full_batch(net, lambda: torch.nn.functional.mse_loss(net(x), y), epochs=50, lr=1e-2)
+    assert last < first and not net.training
+    with pytest.raises(ValueError, match="precision"):
+        fit_full_batch(net, lambda: net(x).sum(), epochs=1, lr=1e-3, precision="fp16")
+    with pytest.raises(ValueError, match="epochs"):
+        fit_full_batch(net, lambda: net(x).sum(), epochs=0, lr=1e-3)
+
+
+@pytest.mark.parametrize("name", ["DMLP_B", "DAE_B"])
+def test_same_seed_same_model_other_seed_differs(name: str) -> None:
+    impulse, phrases = synthetic_study(repeats=2)
+    params, vectors = repo_params(epochs=5), BinaryVector.for_data("data_words", phrases)
+    a = make_model(params, name, phrase_vectors=vectors).fit(impulse, phrases).phrase_to_force(phrases)
+    b = make_model(params, name, phrase_vectors=vectors).fit(impulse, phrases).phrase_to_force(phrases)
+    c = make_model(params, name, phrase_vectors=vectors, seed=4).fit(impulse, phrases).phrase_to_force(phrases)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("name", ["DMLP_S", "DAE_S", "DMLP_B", "DAE_B"])
+def test_save_load_round_trips_predictions_exactly(name: str, tmp_path) -> None:
+    from forcelang import vocab
+    from forcelang.phrases import PhraseTable
+
+    impulse, phrases = synthetic_study(repeats=1)
+    vectors = (BinaryVector.for_data("data_words", phrases) if name.endswith("_B") else
+               PhraseTable(phrases=vocab.MVV_PHRASES, vectors=np.eye(235), model="one-hot"))
+    model = make_model(repo_params(epochs=5), name, phrase_vectors=vectors).fit(impulse, phrases)
+    loaded = load_model(save_model(model, tmp_path / name))
+    assert type(loaded) is type(model) and loaded.name == name and loaded.params == model.params
+    assert loaded.encoding == model.encoding == ("binary" if name.endswith("_B") else "sbert")
+    assert np.array_equal(loaded.phrase_to_force(phrases), model.phrase_to_force(phrases))
+    assert loaded.force_to_phrase(impulse) == model.force_to_phrase(impulse)
+    assert (tmp_path / name / "phrase_table.npz").is_file() == name.endswith("_S")
