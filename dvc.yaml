@@ -7,7 +7,7 @@ stages:
     deps:
       - ${data.raw_dir}
       - stages/ingest.py
-      - forcelang/rawdata.py
+      - forcelang/rawdata
       - forcelang/schemas.py
       - forcelang/vocab.py
     params:

@@ -1,8 +1,9 @@
 """Pandera schemas of the two raw CSV files of a participant folder (SPEC §2): ``trials.csv`` and ``forces.csv``.
 
 They hold the per-cell rules (types, finite numbers, MVV words, known procedures) and the uniqueness of trial ids;
-``forcelang.rawdata`` reads the files as text, validates them here with ``lazy=True`` so that every failing cell is
-reported at once, and adds the checks that span rows or files (time order within a trial, trials without samples).
+``forcelang.rawdata.validation`` reads the files as text, validates them here with ``lazy=True`` so that every
+failing cell is reported at once, and adds the checks that span rows or files (time order within a trial, trials
+without samples).
 Each column's ``description`` is the "expected ..." half of the error message a user sees.
 """
 
@@ -16,7 +17,9 @@ from pandera.typing import Series
 from forcelang.vocab import DIRECTIONS, MODIFIERS, PROCEDURES
 
 TRIALS_COLUMNS: tuple[str, ...] = ("procedure", "trial", "phrase", "modifier", "direction")
-FORCES_COLUMNS: tuple[str, ...] = ("procedure", "trial", "t", "fx", "fy", "fz")
+#: The samples of a recording: time (s) and the force on each axis (N); a raw forces.csv adds the trial they are of.
+SAMPLE_COLUMNS: tuple[str, ...] = ("t", "fx", "fy", "fz")
+FORCES_COLUMNS: tuple[str, ...] = ("procedure", "trial", *SAMPLE_COLUMNS)
 
 #: Allowed words of the vocabulary columns ("" = empty word); also the candidates for "did you mean" hints.
 VOCABULARY: dict[str, tuple[str, ...]] = {

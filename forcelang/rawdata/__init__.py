@@ -1,0 +1,29 @@
+"""Raw participant data (SPEC §2): validation, loading, fingerprints and the importer of the authors' pickles.
+
+Data flow: ``pickles --import_pickles--> data/raw/<participant>/{trials,forces}.csv --load_raw--> ingest ->
+data/interim/trials.parquet -> normalize -> ...``. One module per job:
+
+- :mod:`~forcelang.rawdata.validation` reads and validates CSV tables: a participant folder, or one forces table
+  (:func:`validate_forces`, also what ``describe`` checks a recording with); :class:`Problem`
+- :mod:`~forcelang.rawdata.loading` a raw root -> the trials table and its issues (:func:`load_raw`,
+  :func:`issues_frame`, :class:`RawDataError`)
+- :mod:`~forcelang.rawdata.fingerprint` digests of the raw data (tracking, duplicate participants)
+- :mod:`~forcelang.rawdata.pickle_import` the authors' pickles -> participant folders, through an allow-list unpickler
+"""
+
+from forcelang.rawdata.fingerprint import data_fingerprint, participant_trial_hashes
+from forcelang.rawdata.loading import (
+    ISSUE_COLUMNS, TABLE_COLUMNS, RawDataError, issues_frame, load_raw, participant_folders, read_participant,
+    validate_path,
+)
+from forcelang.rawdata.pickle_import import UnsafePickleError, import_pickles, load_trial_pickle
+from forcelang.rawdata.validation import (
+    FORCES, TRIALS, Problem, check_participant, read_forces, validate_forces, validate_participant,
+)
+
+__all__ = [
+    "FORCES", "ISSUE_COLUMNS", "TABLE_COLUMNS", "TRIALS", "Problem", "RawDataError", "UnsafePickleError",
+    "check_participant", "data_fingerprint", "import_pickles", "issues_frame", "load_raw", "load_trial_pickle",
+    "participant_folders", "participant_trial_hashes", "read_forces", "read_participant", "validate_forces",
+    "validate_participant", "validate_path",
+]

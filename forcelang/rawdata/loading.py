@@ -1,0 +1,128 @@
+"""Load a raw root: every participant folder under ``data/raw`` validated and assembled into the trials table.
+
+Where it sits: ``raw -> ingest -> normalize -> ...``; the ``ingest`` stage calls :func:`load_raw` and writes its
+table to ``data/interim/trials.parquet`` and its problems (:func:`issues_frame`) to ``reports/ingest_issues.csv``.
+Validation itself is :mod:`forcelang.rawdata.validation`; this module decides what a problem costs (the trial, or the
+whole participant) and raises :class:`RawDataError` when data may not go on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from forcelang.rawdata.validation import FORCES, TRIALS, CheckedParticipant, Problem, check_participant
+from forcelang.schemas import SAMPLE_COLUMNS
+
+TABLE_COLUMNS: tuple[str, ...] = (
+    "participant", "procedure", "trial", "phrase", "modifier", "direction", *SAMPLE_COLUMNS,
+)
+ISSUE_COLUMNS: tuple[str, ...] = ("participant", "procedure", "trial", "file", "row", "column", "problem")
+
+
+class RawDataError(Exception):
+    """Raw data that does not meet the contract; ``problems`` holds every finding of the pass."""
+
+    def __init__(self, problems: list[Problem], *, summary: str = "problem(s) in the raw data") -> None:
+        self.problems = list(problems)
+        lines = [f"{len(self.problems)} {summary}:"] + [str(p) for p in self.problems]
+        super().__init__("\n".join(lines))
+
+
+def issues_frame(problems: list[Problem]) -> pd.DataFrame:
+    """The ``reports/ingest_issues.csv`` table: one row per problem, columns :data:`ISSUE_COLUMNS`."""
+    frame = pd.DataFrame(
+        [(p.participant, p.procedure, p.trial, p.file, p.row, p.column, p.message) for p in problems],
+        columns=list(ISSUE_COLUMNS),
+    )
+    return frame.astype({"trial": "Int64", "row": "Int64"})
+
+
+# ---------------------------------------------------------------------------------------- one participant folder
+
+
+def _assemble(checked: CheckedParticipant) -> pd.DataFrame:
+    """The trials of one folder with no problem, in the trials.parquet layout."""
+    if checked.trials is None or checked.forces is None or any(p.trial is None for p in checked.problems):
+        return _empty_table()
+    bad = {(p.procedure, p.trial) for p in checked.problems}
+    trials = checked.trials[[key not in bad for key in zip(checked.trials["procedure"], checked.trials["trial"])]]
+    if trials.empty:
+        return _empty_table()
+    forces = checked.forces.merge(trials[["procedure", "trial"]], on=["procedure", "trial"], how="inner")
+    forces = forces.sort_values(["procedure", "trial"], kind="stable")  # keeps each trial's samples in file order
+    trials = trials.sort_values(["procedure", "trial"]).reset_index(drop=True)
+    bounds = np.flatnonzero(forces[["procedure", "trial"]].ne(forces[["procedure", "trial"]].shift()).any(axis=1))
+    table = trials.assign(participant=checked.participant)
+    for column in SAMPLE_COLUMNS:
+        table[column] = np.split(forces[column].to_numpy(dtype=np.float64), bounds[1:])
+    return table[list(TABLE_COLUMNS)]
+
+
+def _empty_table() -> pd.DataFrame:
+    table = pd.DataFrame({c: pd.Series(dtype=str) for c in TABLE_COLUMNS})
+    table["trial"] = table["trial"].astype(np.int64)
+    for column in SAMPLE_COLUMNS:
+        table[column] = pd.Series(dtype=object)
+    return table
+
+
+def read_participant(folder: str | Path) -> tuple[pd.DataFrame, list[Problem]]:
+    """The folder's valid trials (trials.parquet layout, ordered by procedure, trial) and its problems."""
+    checked = check_participant(folder)
+    return _assemble(checked), checked.problems
+
+
+# ------------------------------------------------------------------------------------------------- raw roots
+
+
+def participant_folders(path: str | Path) -> list[Path]:
+    """The participant folders under ``path``: ``path`` itself if it holds raw CSVs or no subfolders, else its
+    (non-hidden) subfolders, sorted by name."""
+    path = Path(path)
+    if not path.is_dir() or (path / TRIALS).exists() or (path / FORCES).exists():
+        return [path]
+    subfolders = sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith("."))
+    return subfolders or [path]
+
+
+def validate_path(path: str | Path) -> list[Problem]:
+    """Every problem of a participant folder or of a raw root of participant folders."""
+    path = Path(path)
+    if not path.exists():
+        return [Problem(str(path), None, None, "no such folder: expected a participant folder or a raw root")]
+    if path.is_dir() and not any(path.iterdir()):
+        return [Problem(str(path), None, None, f"empty folder: expected {TRIALS} and {FORCES}, or participant "
+                                               "subfolders holding them")]
+    return [p for folder in participant_folders(path) for p in check_participant(folder).problems]
+
+
+def load_raw(raw_dir: str | Path, *, on_invalid: str = "fail") -> tuple[pd.DataFrame, pd.DataFrame]:
+    """All valid trials under ``raw_dir`` (ordered by participant, procedure, trial) and the issues table.
+
+    ``on_invalid="fail"`` raises :class:`RawDataError` listing every problem; ``"skip"`` drops the trials with a
+    problem (the whole participant for a problem not tied to one trial, e.g. a missing file or bad header) and
+    returns the problems as the issues table. Raises too when nothing valid is left.
+    """
+    if on_invalid not in ("fail", "skip"):
+        raise ValueError(f"data.on_invalid must be 'fail' or 'skip', found {on_invalid!r}")
+    raw_dir = Path(raw_dir)
+    problems = [] if raw_dir.is_dir() and any(raw_dir.iterdir()) else validate_path(raw_dir)
+    tables = []
+    for folder in [] if problems else participant_folders(raw_dir):
+        checked = check_participant(folder)
+        problems += checked.problems
+        tables.append(_assemble(checked))
+        untied = sum(p.trial is None for p in checked.problems)
+        if untied and on_invalid == "skip":
+            problems.append(Problem(str(folder), None, None, f"participant skipped: {untied} problem(s) above "
+                                    "are not tied to a single trial", checked.participant))
+    if problems and on_invalid == "fail":
+        raise RawDataError(problems)
+    table = pd.concat(tables, ignore_index=True) if tables else _empty_table()
+    if table.empty:
+        raise RawDataError(problems or [Problem(str(raw_dir), None, None, "no trials found")],
+                           summary="problem(s), and no valid trial is left")
+    return table.reset_index(drop=True), issues_frame(problems)
