@@ -8,17 +8,16 @@ values and refuses everything else, and what would be written is validated befor
 
 from __future__ import annotations
 
-import builtins
-import codecs
+import importlib
 import pickle
 import shutil
 import tempfile
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from numpy._core import multiarray, numeric  # numpy >= 2 (pyproject); older pickles say numpy.core
 
 from forcelang.io import write_csv
 from forcelang.rawdata.loading import RawDataError
@@ -31,34 +30,31 @@ class UnsafePickleError(pickle.UnpicklingError):
     """A pickle referring to anything but numpy arrays and plain Python values."""
 
 
-def _allowed_globals() -> dict[tuple[str, str], object]:
-    allowed: dict[tuple[str, str], object] = {}
-    for module in ("numpy.core.multiarray", "numpy._core.multiarray"):  # numpy 1 and numpy 2 spellings
-        allowed[(module, "_reconstruct")] = multiarray._reconstruct
-        allowed[(module, "scalar")] = multiarray.scalar
-    for module in ("numpy.core.numeric", "numpy._core.numeric"):  # protocol 5 rebuilds arrays from raw bytes
-        allowed[(module, "_frombuffer")] = numeric._frombuffer
-    allowed[("numpy", "ndarray")] = np.ndarray
-    allowed[("numpy", "dtype")] = np.dtype
-    for name in ("dict", "list", "tuple", "set", "frozenset", "str", "bytes", "bytearray", "int", "float",
-                 "complex", "bool"):
-        allowed[("builtins", name)] = getattr(builtins, name)
-    # Protocol-2 pickles store a numpy array's bytes as _codecs.encode(text, "latin1").
-    allowed[("_codecs", "encode")] = codecs.encode
-    return allowed
+_NUMPY_PACKAGES = ("numpy.core", "numpy._core")  # where numpy 1 and numpy 2 pickles name the same functions
+#: The globals a trial pickle may name, as the stream spells them: numpy array reconstruction (protocol 5 rebuilds
+#: arrays from raw bytes with _frombuffer; protocol-2 pickles store their bytes as _codecs.encode(text, "latin1"))
+#: and plain builtins. They are looked up by these names only once the stream asks for one of them.
+_ALLOWED: frozenset[tuple[str, str]] = frozenset(
+    [(f"{package}.multiarray", name) for package in _NUMPY_PACKAGES for name in ("_reconstruct", "scalar")]
+    + [(f"{package}.numeric", "_frombuffer") for package in _NUMPY_PACKAGES]
+    + [("numpy", "ndarray"), ("numpy", "dtype"), ("_codecs", "encode")]
+    + [("builtins", name) for name in ("dict", "list", "tuple", "set", "frozenset", "str", "bytes", "bytearray",
+                                       "int", "float", "complex", "bool")]
+)
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
     """Admits only numpy array reconstruction and plain builtins; nothing else is ever imported or called."""
 
-    _allowed = _allowed_globals()
-
     def find_class(self, module: str, name: str) -> object:
-        try:
-            return self._allowed[(module, name)]
-        except KeyError:
+        if (module, name) not in _ALLOWED:
             raise UnsafePickleError(
-                f"refusing to load {module}.{name}: expected only numpy arrays and plain Python values") from None
+                f"refusing to load {module}.{name}: expected only numpy arrays and plain Python values")
+        with warnings.catch_warnings():
+            # numpy 2 still serves the numpy 1 names of older pickles (numpy.core.*), warning that code should move
+            # to numpy._core; a pickle is data, not code that could move.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return getattr(importlib.import_module(module), name)
 
 
 def load_trial_pickle(path: str | Path) -> object:

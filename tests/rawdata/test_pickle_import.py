@@ -6,8 +6,10 @@ protocols, and pickles that try to run code or load other classes (which must be
 from __future__ import annotations
 
 import collections
+import io
 import os
 import pickle
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +145,27 @@ def test_import_pickles_command(tmp_path, release):
     assert "wrote 2 participant folder(s)" in result.output
     result = CliRunner().invoke(app, ["validate", str(tmp_path / "raw")])
     assert result.exit_code == 0, result.output
+
+
+def test_numpy_1_pickles_load_without_warnings(tmp_path):
+    """Pickles written by numpy 1 name numpy.core.*, which numpy 2 serves with a deprecation warning for code."""
+    force = _force(6, 3.0)
+    old_reconstruct = pickle.dumps(force, protocol=2).replace(b"cnumpy._core.", b"cnumpy.core.")
+    assert b"cnumpy.core.multiarray\n_reconstruct\n" in old_reconstruct
+    frombuffer, args = force.__reduce_ex__(5)  # protocol 5: the array's bytes handed to numpy's _frombuffer
+
+    class FromBuffer(pickle.Pickler):
+        def reducer_override(self, obj):
+            return (frombuffer, (bytes(args[0]), *args[1:])) if obj is force else NotImplemented
+
+    stream = io.BytesIO()
+    FromBuffer(stream, protocol=3).dump(force)  # protocol 3 spells globals as text lines: renamable here
+    old_frombuffer = stream.getvalue().replace(b"cnumpy._core.", b"cnumpy.core.")
+    assert b"cnumpy.core.numeric\n_frombuffer\n" in old_frombuffer
+    for name, data in (("reconstruct.pkl", old_reconstruct), ("frombuffer.pkl", old_frombuffer)):
+        (tmp_path / name).write_bytes(data)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            loaded = load_trial_pickle(tmp_path / name)
+        np.testing.assert_array_equal(loaded, force)
+        assert type(loaded) is np.ndarray
