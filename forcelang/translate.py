@@ -24,13 +24,10 @@ Example::
 
 from __future__ import annotations
 
-import csv
-import io as stdio
 import os
 import re
-import tempfile
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
@@ -41,8 +38,8 @@ from forcelang import io, sbert, vocab
 from forcelang.models import Translator, load_model
 from forcelang.phrases import PhraseTable, open_vocabulary
 from forcelang.preprocess import impulse_to_force, participant_scales, preprocess_recording, resample_trial
-from forcelang.rawdata import FORCES, TRIALS, Problem, RawDataError, read_participant
-from forcelang.schemas import FORCES_COLUMNS, TRIALS_COLUMNS
+from forcelang.rawdata import Problem, RawDataError, read_forces
+from forcelang.schemas import FORCES_COLUMNS, SAMPLE_COLUMNS
 from forcelang.vocab import Phrase
 
 if TYPE_CHECKING:
@@ -50,10 +47,8 @@ if TYPE_CHECKING:
 
 EMPTY: Phrase = ("", "")
 NORM_STATS = Path("data") / "interim" / "norm_stats.csv"
-SAMPLE_COLUMNS: tuple[str, ...] = ("t", "fx", "fy", "fz")
 AXIS_COLOURS: dict[str, str] = {"fx": "red", "fy": "green", "fz": "blue"}
-#: The procedure and trial a plain t,fx,fy,fz recording is validated as (never shown to the user).
-_PLAIN_KEY = ("phrase_to_force", "0")
+_AXES = SAMPLE_COLUMNS[1:]  # fx, fy, fz
 
 
 def phrase_label(phrase: Phrase) -> str:
@@ -78,7 +73,7 @@ class TranslationResult:
 
     def frame(self) -> pd.DataFrame:
         """The profile as a table with columns ``t, fx, fy, fz``."""
-        return pd.DataFrame({"t": self.t, **{a: self.force[:, i] for i, a in enumerate(("fx", "fy", "fz"))}})
+        return pd.DataFrame({"t": self.t, **{a: self.force[:, i] for i, a in enumerate(_AXES)}})
 
 
 @dataclass(frozen=True)
@@ -215,7 +210,8 @@ class ForceLanguage:
         """Describe a CSV of ``t,fx,fy,fz`` (one recording) or a raw ``forces.csv`` (every trial in it, all scaled
         by the file's statistic, as the normalize stage scales one participant's trials).
 
-        The file is checked by the ingest validator; raises :class:`RawDataError` listing every problem.
+        The file is checked by the forces-table validator ingest uses; raises :class:`RawDataError` listing every
+        problem.
         """
         path = Path(path)
         recordings = read_recordings(path)
@@ -266,7 +262,7 @@ def median_scale(norm_stats: str | os.PathLike) -> float:
 def recording_scale(forces: Sequence[np.ndarray], method: str) -> float:
     """The normalize stage's statistic over the samples of ``forces`` (one participant's recordings)."""
     table = pd.DataFrame({"participant": ["recording"] * len(forces)})
-    for i, axis in enumerate(("fx", "fy", "fz")):
+    for i, axis in enumerate(_AXES):
         table[axis] = [np.asarray(f, dtype=float)[:, i] for f in forces]
     return float(participant_scales(table, method)["scale"].iloc[0])
 
@@ -275,100 +271,28 @@ def recording_scale(forces: Sequence[np.ndarray], method: str) -> float:
 
 
 def read_recordings(path: str | os.PathLike) -> list[tuple[str | None, int | None, np.ndarray, np.ndarray]]:
-    """``(procedure, trial, t (n,), forces (n, 3))`` per recording of a CSV, checked by the ingest validator.
+    """``(procedure, trial, t (n,), forces (n, 3))`` per recording of a CSV, checked by the forces-table validator
+    that ingest uses (:func:`forcelang.rawdata.read_forces`); the file is only read.
 
     A file whose header names neither ``procedure`` nor ``trial`` is one recording with columns ``t,fx,fy,fz``
-    (procedure and trial None); otherwise it must be a raw ``forces.csv`` (SPEC §2) and each trial is one recording.
-    Problems name this file, its rows and columns; raises :class:`RawDataError` listing all of them.
+    (procedure and trial None); otherwise it must be a raw ``forces.csv`` (SPEC §2) and each trial is one recording,
+    in (procedure, trial) order. Problems name this file, its rows and columns; raises :class:`RawDataError`
+    listing all of them.
     """
     path = Path(path)
-    with tempfile.TemporaryDirectory(prefix="forcelang-describe-") as scratch:
-        folder = Path(scratch) / "recording"
-        folder.mkdir()
-        plain, problems = _stage(path, folder)
-        if not problems:
-            table, found = read_participant(folder)
-            problems = [_as_user_problem(p, path, plain) for p in found if Path(p.file).name == FORCES]
-            if not problems and table.empty:
-                problems = [Problem(str(path), None, None, "no samples: expected data rows after the header")]
-        if problems:
-            raise RawDataError(problems, summary=f"problem(s) in {path}")
-    return [(None if plain else row.procedure, None if plain else int(row.trial), np.asarray(row.t, dtype=float),
-             np.column_stack([row.fx, row.fy, row.fz])) for row in table.itertuples(index=False)]
-
-
-def _stage(path: Path, folder: Path) -> tuple[bool, list[Problem]]:
-    """Write ``folder/{trials,forces}.csv`` so the ingest validator can check ``path``; True for a plain recording."""
-    data = path.read_bytes() if path.is_file() else None
-    try:
-        text = None if data is None or b"\0" in data else data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        text = None
-    header = next(csv.reader(stdio.StringIO(text)), []) if text else []
-    if text is None or "procedure" in header or "trial" in header or not header:
-        if data is None:
-            return False, [Problem(str(path), None, None, "no such file: expected a CSV with columns t,fx,fy,fz "
-                                                          f"or {','.join(FORCES_COLUMNS)}")]
-        (folder / FORCES).write_bytes(data)
-        _write_trials(folder, _trial_keys(text, header) if text else [])
-        return False, []
-    problems = _plain_header_problems(path, header)
-    lines = text.replace("\r\n", "\n").split("\n")
-    body = [f"{','.join(_PLAIN_KEY)},{line}" if line.strip() else line for line in lines[1:]]
-    if not problems and not any(line.strip() for line in lines[1:]):
-        problems.append(Problem(str(path), None, None, "no samples: expected data rows t,fx,fy,fz after the header"))
-    (folder / FORCES).write_text("\n".join([f"procedure,trial,{lines[0]}", *body]), encoding="utf-8")
-    _write_trials(folder, [_PLAIN_KEY])
-    return True, problems
-
-
-def _plain_header_problems(path: Path, header: list[str]) -> list[Problem]:
-    expected = ",".join(SAMPLE_COLUMNS)
-    problems = [Problem(str(path), 1, name, f"missing column {name!r}: expected columns {expected} (or the raw "
-                                            f"forces.csv layout {','.join(FORCES_COLUMNS)}), found {','.join(header)}")
-                for name in SAMPLE_COLUMNS if name not in header]
-    problems += [Problem(str(path), 1, name, f"unexpected column {name!r}: expected only {expected}")
-                 for name in dict.fromkeys(header) if name not in SAMPLE_COLUMNS]
-    problems += [Problem(str(path), 1, name, f"duplicate column {name!r}: expected each of {expected} once")
-                 for name in dict.fromkeys(header) if header.count(name) > 1]
-    return problems
-
-
-def _trial_keys(text: str, header: list[str]) -> list[tuple[str, str]]:
-    """Distinct (procedure, trial) cells of a raw forces.csv, so that the staged trials.csv lists each trial once."""
-    if "procedure" not in header or "trial" not in header:
-        return []
-    keys: dict[tuple[str, str], None] = {}
-    for row in csv.DictReader(stdio.StringIO(text)):
-        trial = str(row.get("trial") or "")
-        try:
-            number = float(trial)
-            trial = str(int(number)) if number.is_integer() else trial
-        except ValueError:
-            pass
-        keys.setdefault((str(row.get("procedure") or ""), trial), None)
-    return list(keys)
-
-
-def _write_trials(folder: Path, keys: Sequence[tuple[str, str]]) -> None:
-    with open(folder / TRIALS, "w", newline="", encoding="utf-8") as fh:
-        writer = csv.writer(fh, lineterminator="\n")
-        writer.writerow(TRIALS_COLUMNS)
-        writer.writerows([procedure, trial, "", "", ""] for procedure, trial in keys)
-
-
-_FIELDS = re.compile(r"expected (\d+) comma-separated fields \(procedure,trial,([^)]*)\), found (\d+)")
-
-
-def _as_user_problem(problem: Problem, path: Path, plain: bool) -> Problem:
-    """A problem of the staged copy, told about the user's file (and, for a plain recording, its 4 columns)."""
-    message = problem.message
-    if plain:
-        message = _FIELDS.sub(lambda m: f"expected {int(m[1]) - 2} comma-separated fields ({m[2]}), "
-                                        f"found {int(m[3]) - 2}", message)
-        message = message.replace(f" within {_PLAIN_KEY[0]} trial {_PLAIN_KEY[1]}", "")
-        return replace(problem, file=str(path), message=message, procedure=None, trial=None)
-    return replace(problem, file=str(path))
+    if not path.is_file():
+        expected = f"{','.join(SAMPLE_COLUMNS)} or {','.join(FORCES_COLUMNS)}"
+        raise RawDataError([Problem(str(path), None, None, f"no such file: expected a CSV with columns {expected}")],
+                           summary=f"problem(s) in {path}")
+    forces, problems = read_forces(path.read_bytes(), source=path, layout="either")
+    if not problems and forces.empty:
+        problems = [Problem(str(path), None, None, "no samples: expected data rows after the header")]
+    if problems:
+        raise RawDataError(problems, summary=f"problem(s) in {path}")
+    if "trial" not in forces:
+        return [(None, None, forces["t"].to_numpy(), forces[list(_AXES)].to_numpy())]
+    return [(str(procedure), int(trial), samples["t"].to_numpy(), samples[list(_AXES)].to_numpy())
+            for (procedure, trial), samples in forces.groupby(["procedure", "trial"], sort=True)]
 
 
 # ------------------------------------------------------------------------------------------------- outputs

@@ -7,8 +7,12 @@ trained (300 epochs, hidden layers 128-64) and saved under ``models/`` beside a 
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
+import sys
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pandas as pd
@@ -129,6 +133,49 @@ def test_describe_reports_bad_files_with_file_row_and_column(project, tmp_path):
     assert f"{raw_layout}, row 2, column trial: expected an integer trial id, found 'x'" in result.output
     with pytest.raises(RawDataError, match="no such file"):
         ForceLanguage.load(project / "models", "DAE_B").describe_csv(tmp_path / "absent.csv")
+
+
+_WRITES: list[str] | None = None  # what the audit hook saw written while _writes() was active
+_WRITE_FLAGS = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_TRUNC
+
+
+def _audit(event: str, args: tuple) -> None:
+    if _WRITES is None:
+        return
+    if event == "open" and ((isinstance(args[1], str) and set(args[1]) & set("wax+")) or args[2] & _WRITE_FLAGS):
+        _WRITES.append(f"open {args[0]!s} {args[1] or args[2]}")
+    elif event in ("os.mkdir", "os.rename", "os.remove", "os.symlink", "os.link"):
+        _WRITES.append(f"{event} {args[0]!s}")
+
+
+@contextlib.contextmanager
+def _writes() -> Iterator[list[str]]:
+    """Every file opened for writing and every folder made, renamed or removed by this process in the block."""
+    global _WRITES
+    if not getattr(sys.modules[__name__], "_audit_installed", False):
+        sys.addaudithook(_audit)  # hooks cannot be removed: it stays, inert outside the block
+        globals()["_audit_installed"] = True
+    _WRITES = []
+    try:
+        yield _WRITES
+    finally:
+        _WRITES = None
+
+
+def test_describe_names_the_users_file_and_row_and_writes_nothing(project, tmp_path):
+    fl = ForceLanguage.load(project / "models", "DAE_B")
+    recording = tmp_path / "my push.csv"
+    recording.write_text("t,fx,fy,fz\n0.0,0,0,0\n0.1,1,0,0\n0.2,x,0,0\n0.3,1,0,0\n", encoding="utf-8")
+    with _writes() as written, pytest.raises(RawDataError) as err:
+        fl.describe_csv(recording)
+    assert written == []
+    [problem] = err.value.problems
+    assert (problem.file, problem.row, problem.column) == (str(recording), 4, "fx")
+    assert problem.message == "expected a finite number, found 'x'"
+    assert str(err.value).splitlines()[0] == f"1 problem(s) in {recording}:"
+    with _writes() as written:  # the hook does see writes
+        (tmp_path / "probe.txt").write_text("x")
+    assert written == [f"open {tmp_path / 'probe.txt'} w"]
 
 
 def test_load_names_what_is_missing(project, tmp_path):
