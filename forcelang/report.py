@@ -39,7 +39,6 @@ PER_HELD_OUT = ("ood_modifier", "ood_direction", "loso")
 HELD_OUT_LABEL = {"ood_modifier": "held-out modifier", "ood_direction": "held-out direction",
                   "loso": "held-out participant"}
 EXAMPLES_PER_SETTING = 3
-AXIS_COLOURS = (("x", "tab:red"), ("y", "tab:green"), ("z", "tab:blue"))
 
 
 # ---------------------------------------------------------------- numbers
@@ -148,10 +147,6 @@ def held_out_table(results: pd.DataFrame, setting: str, metric: str, models: Seq
     return table
 
 
-def _phrase_label(modifier: str, direction: str) -> str:
-    return vocab.phrase_text(modifier, direction) or "(empty phrase)"
-
-
 def examples(
     setting: str, eval_dir: Path, models: Sequence[str], *, profiles: Mapping[str, np.ndarray], index: pd.DataFrame,
     path: Path, smooth: int = 1,
@@ -182,12 +177,12 @@ def examples(
     for r, (_, trial) in enumerate(picks.iterrows()):
         row = int(trial["row"])
         info = by_row.loc[row]
-        true_phrase = _phrase_label(info["modifier"], info["direction"])
+        true_phrase = vocab.phrase_label(info["modifier"], info["direction"])
         curves = [("reference", f"true: {true_phrase}", profiles["impulse"][row] * float(info["scale"]))]
         for m in models:
             hit = np.flatnonzero((preds[m]["split"] == split) & (preds[m]["row"] == row))[0]
             scored = trials[m][(trials[m].split == split) & (trials[m].row == row)].iloc[0]
-            predicted = _phrase_label(scored["pred_modifier"], scored["pred_direction"])
+            predicted = vocab.phrase_label(scored["pred_modifier"], scored["pred_direction"])
             curves.append((m, f"-> {predicted}", preds[m]["impulse"][hit]))
             table.append({"setting": setting, "split": split, "row": row, "participant": str(info["participant"]),
                           "trial": int(info["trial"]), "true_phrase": true_phrase, "model": m,
@@ -196,7 +191,7 @@ def examples(
         for c, (name, label, impulse) in enumerate(curves):
             ax = axes[r, c]
             force = impulse_to_force(impulse, duration=duration, smooth=1 if c == 0 else smooth)
-            for (axis, colour), f in zip(AXIS_COLOURS, force):
+            for (axis, colour), f in zip(vocab.AXIS_COLOURS.items(), force):
                 ax.plot(t, f, color=colour, lw=1, label=axis)
             ax.set_title(f"{name}\n{label}", fontsize=7)
             ax.tick_params(labelsize=6)

@@ -34,26 +34,20 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from forcelang import io, sbert, vocab
+from forcelang import io, sbert
 from forcelang.models import Translator, load_model
 from forcelang.phrases import PhraseTable, open_vocabulary
 from forcelang.preprocess import impulse_to_force, participant_scales, preprocess_recording, resample_trial
 from forcelang.rawdata import Problem, RawDataError, read_forces
 from forcelang.schemas import FORCES_COLUMNS, SAMPLE_COLUMNS
-from forcelang.vocab import Phrase
+from forcelang.vocab import AXIS_COLOURS, Phrase, phrase_label
 
 if TYPE_CHECKING:
     from sentence_transformers import SentenceTransformer
 
 EMPTY: Phrase = ("", "")
 NORM_STATS = Path("data") / "interim" / "norm_stats.csv"
-AXIS_COLOURS: dict[str, str] = {"fx": "red", "fy": "green", "fz": "blue"}
 _AXES = SAMPLE_COLUMNS[1:]  # fx, fy, fz
-
-
-def phrase_label(phrase: Phrase) -> str:
-    """``Move quickly left.``, or ``(empty phrase)``."""
-    return vocab.phrase_text(*phrase) or "(empty phrase)"
 
 
 @dataclass(frozen=True)
@@ -69,7 +63,7 @@ class TranslationResult:
 
     @property
     def phrase_text(self) -> str:
-        return phrase_label(self.phrase)
+        return phrase_label(*self.phrase)
 
     def frame(self) -> pd.DataFrame:
         """The profile as a table with columns ``t, fx, fy, fz``."""
@@ -87,7 +81,7 @@ class Description:
 
     def __str__(self) -> str:
         where = self.source if self.trial is None else f"{self.source} {self.procedure} trial {self.trial}"
-        return f"{where}: {phrase_label(self.phrase)} {self.phrase!r}"
+        return f"{where}: {phrase_label(*self.phrase)} {self.phrase!r}"
 
 
 class ForceLanguage:

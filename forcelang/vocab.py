@@ -1,4 +1,5 @@
-"""The Minimal Viable Vocabulary (SPEC §1): modifier and direction words, axes, and phrase text rendering.
+"""The Minimal Viable Vocabulary (SPEC §1): modifier and direction words, axes (and their plot colours), and phrase
+text rendering.
 
 Everything downstream names words exactly as here. A phrase is a pair ``(modifier, direction)`` where either
 word may be ``""``. ``MVV_PHRASES`` enumerates the 13 x 18 + 1 = 235 phrases the decoders choose from.
@@ -28,6 +29,9 @@ AXES: dict[str, np.ndarray] = {
     "up": np.array([0.0, 0.0, 1.0]),
     "down": np.array([0.0, 0.0, -1.0]),
 }
+
+#: The plot colour of each force axis, in fx, fy, fz order: report figures and ``forcelang translate`` plots.
+AXIS_COLOURS: dict[str, str] = {"fx": "tab:red", "fy": "tab:green", "fz": "tab:blue"}
 
 Phrase = tuple[str, str]  # (modifier, direction), "" = empty word
 
@@ -100,6 +104,11 @@ def phrase_text(modifier: str, direction: str, join: str = DEFAULT_JOIN) -> str:
     if not parts:
         return ""
     return "Move " + " ".join(parts) + "."
+
+
+def phrase_label(modifier: str, direction: str) -> str:
+    """A phrase as people read it: its :func:`phrase_text` (``Move quickly left.``), or ``(empty phrase)``."""
+    return phrase_text(modifier, direction) or "(empty phrase)"
 
 
 def _all_phrases() -> tuple[Phrase, ...]:
