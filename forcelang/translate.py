@@ -280,7 +280,8 @@ def read_recordings(path: str | os.PathLike) -> list[tuple[str | None, int | Non
                            summary=f"problem(s) in {path}")
     forces, problems = read_forces(path.read_bytes(), source=path, layout="either")
     if not problems and forces.empty:
-        problems = [Problem(str(path), None, None, "no samples: expected data rows after the header")]
+        problems = [Problem(str(path), None, None, f"no samples: expected data rows {','.join(forces.columns)} "
+                                                   "after the header")]
     if problems:
         raise RawDataError(problems, summary=f"problem(s) in {path}")
     if "trial" not in forces:

@@ -378,7 +378,7 @@ def _forces_layout(data: TableData, layout: str) -> _Layout:
 def read_forces(data: TableData, *, source: str | os.PathLike,
                 layout: str = "forces") -> tuple[pd.DataFrame, list[Problem]]:
     """The rows of one forces table that pass the cell checks (typed: ``t, fx, fy, fz`` float64, ``trial`` int64)
-    and every problem of the table, each naming ``source``, its row and what was expected.
+    and every problem of the table in file order, each naming ``source``, its row and what was expected.
 
     ``data``: the table's CSV text, or its bytes as read from a file (checked to be UTF-8 text too), or a data
     frame (its rows numbered as in the CSV it would be written as: header = row 1). ``layout``: ``forces``, a raw
@@ -391,7 +391,7 @@ def read_forces(data: TableData, *, source: str | os.PathLike,
     table = _check_table(data, str(source), chosen)
     coerced = table.coerced if table.coerced is not None else chosen.schema.validate(
         pd.DataFrame({c: pd.Series(dtype=str) for c in chosen.columns}))
-    return coerced.reset_index(drop=True), table.problems
+    return coerced.reset_index(drop=True), sorted(table.problems, key=lambda p: p.row or 0)
 
 
 def validate_forces(data: TableData, *, source: str | os.PathLike, layout: str = "forces") -> list[Problem]:

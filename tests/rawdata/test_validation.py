@@ -194,8 +194,8 @@ def test_a_recording_is_checked_without_procedure_and_trial():
     text = "t,fx,fy,fz\n0.0,0,0,0\n0.1,1,0,0\n0.1,1,0,0\n0.2,1,2\n"
     problems = validate_forces(text, source="push.csv", layout="recording")
     assert [str(p) for p in problems] == [
-        "push.csv, row 5: expected 4 comma-separated fields (t,fx,fy,fz), found 3",
         "push.csv, row 4, column t: time not strictly increasing: expected t > 0.1 (row 3), found 0.1",
+        "push.csv, row 5: expected 4 comma-separated fields (t,fx,fy,fz), found 3",
     ]
     assert all(p.procedure is None and p.trial is None for p in problems)
     assert validate_forces(text, source="push.csv", layout="forces")[0].message.startswith("missing column")
