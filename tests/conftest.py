@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import csv
 import functools
+import hashlib
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -75,6 +76,12 @@ def valid_rows(
         for k in range(n_samples)
     ]
     return trials, forces
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    """The sha256 of every file under ``root`` and the list of its paths: equal before and after = untouched."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()} | {"dirs": str(sorted(map(str, root.rglob("*"))))}
 
 
 @pytest.fixture

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import ast
 import re
-from pathlib import Path
-
 from conftest import REPO
 
 DOC = (REPO / "docs" / "architecture.md").read_text(encoding="utf-8")

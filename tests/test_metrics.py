@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forcelang import metrics, vocab
+from forcelang import metrics
 from forcelang.metrics import WordTable
 from forcelang.phrases import metric_words
 

@@ -21,7 +21,7 @@ margin form (``contrastive: margin``, :func:`margin_contrastive`). Translation: 
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch

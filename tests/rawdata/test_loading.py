@@ -1,22 +1,16 @@
 """Loading raw roots (``forcelang.rawdata.loading``): the trials layout; skip drops only bad trials; raw folders are
-never modified; the digitized real data ingests cleanly; ``forcelang validate`` and the ingest stage behave as
-documented. All on real files under tmp_path."""
+never modified; the digitized real data ingests cleanly; ``forcelang validate`` behaves as documented (the ingest
+stage: ``tests/stages/test_ingest_stage.py``). All on real files under tmp_path."""
 
 from __future__ import annotations
 
-import hashlib
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
-import yaml
 from typer.testing import CliRunner
 
-from conftest import DIGITIZED, valid_rows, write_participant
+from conftest import DIGITIZED, tree_digest, valid_rows, write_participant
 from forcelang.cli import app
 from forcelang.rawdata import (
     ISSUE_COLUMNS,
@@ -89,25 +83,20 @@ def test_skip_with_nothing_valid_left_raises(tmp_path):
         load_raw(tmp_path, on_invalid="ignore")
 
 
-def _tree_digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()} | {"dirs": str(sorted(map(str, root.rglob("*"))))}
-
-
 def test_raw_folders_are_not_modified(tmp_path):
     raw = tmp_path / "raw"
     write_participant(raw / "p00", *valid_rows(3, 5))
     trials, forces = valid_rows(3, 5)
     trials[0][4] = "west"
     write_participant(raw / "p01", trials, forces)
-    before = _tree_digest(raw)
+    before = tree_digest(raw)
     validate_path(raw)
     load_raw(raw, on_invalid="skip")
     with pytest.raises(RawDataError):
         load_raw(raw)
     data_fingerprint(raw)
     participant_trial_hashes(raw / "p00")
-    assert _tree_digest(raw) == before
+    assert tree_digest(raw) == before
 
 
 # ----------------------------------------------------------------------------------------------- digitized data
@@ -149,50 +138,3 @@ def test_validate_command(tmp_path):
     assert f"{tmp_path / 'bad' / 'p00' / 'forces.csv'}, row 3, column t: expected a finite number" in result.output
     assert "row 3, column modifier" in result.output and "did you mean 'greatly'" in result.output
     assert "2 problem(s)" in result.output
-
-
-# ----------------------------------------------------------------------------------------------- ingest stage
-
-
-def _run_ingest(workdir: Path, raw: Path, on_invalid: str) -> subprocess.CompletedProcess:
-    params = {"data": {"raw_dir": str(raw), "procedures": ["phrase_to_force"], "on_invalid": on_invalid},
-              "tracking": {"enabled": False}}
-    workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "params.yaml").write_text(yaml.safe_dump(params))
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "stages.ingest"], cwd=workdir, env=env, capture_output=True,
-                          text=True, timeout=120)
-
-
-def test_ingest_stage_writes_table_and_issues(tmp_path):
-    raw = tmp_path / "raw"
-    write_participant(raw / "p00", *valid_rows(3, 5))
-    write_participant(raw / "p01", *valid_rows(2, 5))
-    done = _run_ingest(tmp_path / "work", raw, "fail")
-    assert done.returncode == 0, done.stderr
-    table = pd.read_parquet(tmp_path / "work" / "data" / "interim" / "trials.parquet")
-    assert len(table) == 5 and list(table.columns) == list(TABLE_COLUMNS)
-    np.testing.assert_allclose(table.iloc[0]["t"], [0.0, 0.01, 0.02, 0.03, 0.04])
-    issues = (tmp_path / "work" / "reports" / "ingest_issues.csv").read_text()
-    assert issues.strip() == ",".join(ISSUE_COLUMNS)
-
-
-def test_ingest_stage_fails_on_bad_data_without_writing_a_table(tmp_path):
-    raw = tmp_path / "raw"
-    trials, forces = valid_rows(3, 5)
-    trials[2][4] = "lefft"
-    forces[0][2] = "nan"
-    write_participant(raw / "p00", trials, forces)
-    before = _tree_digest(raw)
-    done = _run_ingest(tmp_path / "work", raw, "fail")
-    assert done.returncode == 1
-    assert "trials.csv, row 4, column direction" in done.stderr and "forces.csv, row 2, column t" in done.stderr
-    assert not (tmp_path / "work" / "data" / "interim" / "trials.parquet").exists()
-    issues = pd.read_csv(tmp_path / "work" / "reports" / "ingest_issues.csv")
-    assert len(issues) == 2
-    done = _run_ingest(tmp_path / "work", raw, "skip")
-    assert done.returncode == 0, done.stderr
-    table = pd.read_parquet(tmp_path / "work" / "data" / "interim" / "trials.parquet")
-    assert table["trial"].tolist() == [1]
-    assert sorted(pd.read_csv(tmp_path / "work" / "reports" / "ingest_issues.csv")["trial"]) == [0, 2]
-    assert _tree_digest(raw) == before
