@@ -75,17 +75,30 @@ def add_participant(
         typer.echo(line)
 
 
+MODELS_DIR_HELP = "Folder of trained models; default the project's paths.models (dvc repro train_b / train_s)."
+
+
+def project_models_dir() -> Path:
+    """The models folder ``params.yaml`` in the working directory names (``paths.models``)."""
+    from forcelang import io
+
+    params = Path("params.yaml")
+    if not params.is_file():
+        raise typer.BadParameter("no params.yaml here: run in the project root or pass --models-dir")
+    return Path(io.load_params(params)["paths"]["models"])
+
+
 @app.command()
 def translate(
     texts: List[str] = typer.Argument(..., help="Texts to translate into force profiles."),
     model: str = typer.Option("DAE_S", "--model", help="Trained model under --models-dir."),
     out: Path = typer.Option(Path("translations"), "--out", help="Folder for <slug>.csv and <slug>.png per text."),
-    models_dir: Path = typer.Option(Path("models"), "--models-dir", help="Folder of trained models (dvc repro train)."),
+    models_dir: Optional[Path] = typer.Option(None, "--models-dir", help=MODELS_DIR_HELP),
 ) -> None:
     """Map each text to its MVV phrase (SBERT, threshold translate.sigma) and to a force profile in newtons."""
     from forcelang.translate import ForceLanguage, slug, write_profile
 
-    fl = ForceLanguage.load(models_dir, model)
+    fl = ForceLanguage.load(models_dir or project_models_dir(), model)
     taken: set[str] = set()
     for result in fl.translate_many(texts):
         csv_path, png_path = write_profile(result, out, slug(result.text, taken=taken))
@@ -97,13 +110,13 @@ def translate(
 def describe(
     files: List[Path] = typer.Argument(..., help="CSV recordings: t,fx,fy,fz, or a raw forces.csv (each trial)."),
     model: str = typer.Option("DAE_B", "--model", help="Trained model under --models-dir."),
-    models_dir: Path = typer.Option(Path("models"), "--models-dir", help="Folder of trained models (dvc repro train)."),
+    models_dir: Optional[Path] = typer.Option(None, "--models-dir", help=MODELS_DIR_HELP),
 ) -> None:
     """Print the phrase a trained model gives each force recording; bad files get the validator's messages."""
     from forcelang.rawdata import RawDataError
     from forcelang.translate import ForceLanguage
 
-    fl = ForceLanguage.load(models_dir, model)
+    fl = ForceLanguage.load(models_dir or project_models_dir(), model)
     failed = False
     for file in files:
         try:

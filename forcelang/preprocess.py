@@ -27,7 +27,6 @@ from forcelang import vocab
 NORMALIZE_METHODS: tuple[str, ...] = ("none", "max_abs", "rms", "dataset_max_abs")
 #: ``preprocess.trim``: ``strict`` keeps samples with ``t < T`` (the authors' code), ``inclusive`` with ``t <= T``.
 TRIMS: tuple[str, ...] = ("strict", "inclusive")
-AXES: tuple[str, ...] = ("fx", "fy", "fz")
 KEYS: list[str] = ["participant", "procedure", "trial"]
 INDEX_COLUMNS: list[str] = [
     "row", "participant", "procedure", "trial", "phrase", "modifier", "direction", "scale", "t0",
@@ -52,7 +51,7 @@ def participant_scales(table: pd.DataFrame, method: str) -> pd.DataFrame:
         if method == "none":
             scale = 1.0
         else:
-            samples = np.concatenate([np.asarray(x, dtype=float) for axis in AXES for x in group[axis]])
+            samples = np.concatenate([np.asarray(x, dtype=float) for axis in vocab.FORCE_AXES for x in group[axis]])
             scale = float(np.max(np.abs(samples))) if method == "max_abs" else float(np.sqrt(np.mean(samples**2)))
             if not np.isfinite(scale) or scale <= 0.0:
                 raise ValueError(
@@ -80,7 +79,7 @@ def normalize(table: pd.DataFrame, *, procedures: Sequence[str], method: str) ->
     stats = participant_scales(kept, method)
     scale = kept["participant"].map(stats.set_index("participant")["scale"]).to_numpy()
     normalized = kept.copy()
-    for axis in AXES:
+    for axis in vocab.FORCE_AXES:
         normalized[axis] = [np.asarray(x, dtype=float) / s for x, s in zip(kept[axis], scale)]
     return normalized, stats
 

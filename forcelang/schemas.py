@@ -14,11 +14,11 @@ import pandas as pd
 import pandera.pandas as pa
 from pandera.typing import Series
 
-from forcelang.vocab import DIRECTIONS, MODIFIERS, PROCEDURES
+from forcelang.vocab import DIRECTIONS, FORCE_AXES, MODIFIERS, PROCEDURES
 
 TRIALS_COLUMNS: tuple[str, ...] = ("procedure", "trial", "phrase", "modifier", "direction")
 #: The samples of a recording: time (s) and the force on each axis (N); a raw forces.csv adds the trial they are of.
-SAMPLE_COLUMNS: tuple[str, ...] = ("t", "fx", "fy", "fz")
+SAMPLE_COLUMNS: tuple[str, ...] = ("t", *FORCE_AXES)
 FORCES_COLUMNS: tuple[str, ...] = ("procedure", "trial", *SAMPLE_COLUMNS)
 
 #: Allowed words of the vocabulary columns ("" = empty word); also the candidates for "did you mean" hints.

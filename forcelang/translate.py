@@ -1,6 +1,6 @@
 """The Python API behind ``forcelang translate`` and ``forcelang describe``: trained translators used on new input.
 
-Where it sits: at the end of the data flow, ``train@MODEL -> models/<MODEL>/ -> ForceLanguage``. ``translate`` maps an
+Where it sits: at the end of the data flow, ``train_{b,s}@MODEL -> models/<MODEL>/ -> ForceLanguage``. ``translate`` maps an
 open-vocabulary text to its MVV phrase (SPEC §4: SBERT similarity above ``translate.sigma``, else the empty phrase)
 and the phrase to a 256-step force profile in newtons; ``describe`` reads a force recording, preprocesses it exactly
 as the pipeline does (``preprocess.*``) and returns the model's phrase.
@@ -46,7 +46,6 @@ if TYPE_CHECKING:
     from sentence_transformers import SentenceTransformer
 
 EMPTY: Phrase = ("", "")
-NORM_STATS = Path("data") / "interim" / "norm_stats.csv"
 _AXES = SAMPLE_COLUMNS[1:]  # fx, fy, fz
 
 
@@ -105,22 +104,23 @@ class ForceLanguage:
         params: Mapping[str, Any] | str | os.PathLike | None = None,
         reference_scale: float | None = None,
     ) -> "ForceLanguage":
-        """The model in ``models_dir/model`` (written by ``dvc repro train@<model>``).
+        """The model in ``models_dir/model`` (written by the ``train_{b,s}@<model>`` stage of ``dvc repro``).
 
         ``params``: a dict or a params.yaml path; default the ``params.yaml`` beside ``models_dir`` (the project
-        root). ``reference_scale`` (N) maps predictions to newtons; default the median scale in
-        ``data/interim/norm_stats.csv`` beside ``models_dir``.
+        root). ``reference_scale`` (N) maps predictions to newtons; default the median scale in that project's
+        ``paths.norm_stats``.
         """
         models_dir = Path(models_dir)
         root = models_dir.resolve().parent
         folder = models_dir / model
-        if not (folder / "config.json").is_file():
-            raise FileNotFoundError(f"{folder}: no trained model; run `dvc repro train@{model}` first "
-                                    f"(or pass --models-dir)")
         if params is None or isinstance(params, (str, os.PathLike)):
             params = io.load_params(params or root / "params.yaml")
+        if not (folder / "config.json").is_file():
+            stage = "train_s" if model in (params.get("models") or {}).get("sbert", {}) else "train_b"
+            raise FileNotFoundError(f"{folder}: no trained model; run `dvc repro {stage}@{model}` first "
+                                    f"(or pass --models-dir)")
         if reference_scale is None:
-            reference_scale = median_scale(root / NORM_STATS)
+            reference_scale = median_scale(root / params["paths"]["norm_stats"])
         return cls(translator=load_model(folder), params=params, reference_scale=reference_scale)
 
     # ---- settings
@@ -130,7 +130,8 @@ class ForceLanguage:
 
     @property
     def steps(self) -> int:
-        return int(self.params["preprocess"]["steps"])
+        """Steps per axis of the model's profiles (``preprocess.steps`` of the data it was fitted on)."""
+        return int(self.translator.force_dim_) // 3
 
     @property
     def trim(self) -> str:

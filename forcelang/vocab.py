@@ -21,7 +21,7 @@ DIRECTIONS: tuple[str, ...] = (
 PROCEDURES: tuple[str, ...] = ("phrase_to_force", "force_to_phrase")
 
 #: Unit vectors of the simple direction words: +x = right, +y = forward, +z = up.
-AXES: dict[str, np.ndarray] = {
+WORD_VECTORS: dict[str, np.ndarray] = {
     "right": np.array([1.0, 0.0, 0.0]),
     "left": np.array([-1.0, 0.0, 0.0]),
     "forward": np.array([0.0, 1.0, 0.0]),
@@ -30,8 +30,10 @@ AXES: dict[str, np.ndarray] = {
     "down": np.array([0.0, 0.0, -1.0]),
 }
 
-#: The plot colour of each force axis, in fx, fy, fz order: report figures and ``forcelang translate`` plots.
-AXIS_COLOURS: dict[str, str] = {"fx": "tab:red", "fy": "tab:green", "fz": "tab:blue"}
+#: The force columns of a recording, in the x, y, z order of every profile ([Jx, Jy, Jz]).
+FORCE_AXES: tuple[str, ...] = ("fx", "fy", "fz")
+#: The plot colour of each force axis: report figures and ``forcelang translate`` plots.
+AXIS_COLOURS: dict[str, str] = dict(zip(FORCE_AXES, ("tab:red", "tab:green", "tab:blue")))
 
 Phrase = tuple[str, str]  # (modifier, direction), "" = empty word
 
@@ -70,7 +72,7 @@ def direction_vector(direction: str) -> np.ndarray:
     words = direction_words(direction)
     if not words:
         return np.zeros(3)
-    v = sum(AXES[w] for w in words)
+    v = sum(WORD_VECTORS[w] for w in words)
     return v / np.linalg.norm(v)
 
 

@@ -2,7 +2,7 @@
 
 One module-wide project: 3 simulated participants, norm_stats.csv from the normalize step, and DAE_S and DAE_B
 trained (300 epochs, hidden layers 128-64) and saved under ``models/`` beside a ``params.yaml``, as
-``dvc repro train@MODEL`` leaves them.
+``dvc repro train_{b,s}@MODEL`` leaves them.
 """
 
 from __future__ import annotations
@@ -183,7 +183,7 @@ def test_describe_names_the_users_file_and_row_and_writes_nothing(project, tmp_p
 
 
 def test_load_names_what_is_missing(project, tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"dvc repro train@DMLP_B"):
+    with pytest.raises(FileNotFoundError, match=r"dvc repro train_b@DMLP_B"):
         ForceLanguage.load(project / "models", "DMLP_B")
     bare = tmp_path / "models"
     shutil.copytree(project / "models" / "DAE_B", bare / "DAE_B")
