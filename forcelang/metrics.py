@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, vocab
+from forcelang.phrases import table_rows
 from forcelang.preprocess import final_impulse
 from forcelang.vocab import Phrase
 
@@ -68,16 +69,9 @@ class WordTable:
         return cls(words=arrays["word"].tolist(), vectors=arrays["vector"], model=str(arrays["model"]), join=join)
 
     def _rows(self, words: Sequence[str]) -> np.ndarray:
-        rows = np.empty(len(words), dtype=np.int64)
-        for i, word in enumerate(words):
-            j = self._row.get(word)
-            if j is None:
-                raise KeyError(
-                    f"word {i} {word!r} is not in the metric word table (model {self.model!r}; "
-                    f"expected '' or an MVV modifier or a direction text like {vocab.direction_text('left-up', self.join)!r})"
-                )
-            rows[i] = j
-        return rows
+        return table_rows(self._row, words, missing=lambda i, word: (
+            f"word {i} {word!r} is not in the metric word table (model {self.model!r}; expected '' or an MVV "
+            f"modifier or a direction text like {vocab.direction_text('left-up', self.join)!r})"))
 
     def vector(self, word: str) -> np.ndarray:
         """Unit vector of one word or direction label (KeyError naming the word when it is not in the table)."""

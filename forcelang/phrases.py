@@ -14,7 +14,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -205,6 +205,17 @@ def binary_decode(scores: np.ndarray) -> list[Phrase]:
 
 
 # ---------------------------------------------------------------- SBERT phrase table
+def table_rows(row_of: Mapping[str, int], keys: Sequence[str], *, missing: Callable[[int, str], str]) -> np.ndarray:
+    """int64 rows of ``keys`` in a lookup table; the first key it lacks is a ``KeyError`` saying ``missing(i, key)``."""
+    rows = np.empty(len(keys), dtype=np.int64)
+    for i, key in enumerate(keys):
+        j = row_of.get(key)
+        if j is None:
+            raise KeyError(missing(i, key))
+        rows[i] = j
+    return rows
+
+
 def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -315,15 +326,9 @@ class PhraseTable:
 
     def vectors_for_texts(self, texts: Sequence[str]) -> np.ndarray:
         """(n, D) vectors of texts in the table (MVV renderings or free-text phrases of the data set)."""
-        rows = np.empty(len(texts), dtype=np.int64)
-        for i, text in enumerate(texts):
-            j = self._text_row.get(text)
-            if j is None:
-                raise KeyError(
-                    f"text {i} {text!r} is not in the phrase table (model {self._model!r}); "
-                    "rerun the embed stage on a data set that contains it"
-                )
-            rows[i] = j
+        rows = table_rows(self._text_row, texts, missing=lambda i, text: (
+            f"text {i} {text!r} is not in the phrase table (model {self._model!r}); "
+            "rerun the embed stage on a data set that contains it"))
         return self._vectors[rows]
 
     def similarities(self, vectors: np.ndarray) -> np.ndarray:

@@ -11,6 +11,8 @@ import copy
 import csv
 import functools
 import hashlib
+import shutil
+import subprocess
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -146,3 +148,20 @@ def synthetic_study(repeats: int = 6, seed: int = 0, *, steps: int = 256,
                 impulse.append((profile + rng.normal(0.0, 0.01, profile.shape)).ravel())
                 phrases.append((modifier, direction))
     return np.asarray(impulse, dtype=np.float32), phrases
+
+
+def copy_project(dest: Path, *, params: dict | None = None) -> Path:
+    """A runnable copy of the project in ``dest`` (the library, the stages, dvc.yaml, params.yaml, the DVC config,
+    a fresh git repository), with ``params`` written as its params.yaml when given; returns ``dest``."""
+    dest.mkdir(parents=True, exist_ok=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for folder in ("forcelang", "stages"):
+        shutil.copytree(REPO / folder, dest / folder, ignore=ignore)
+    for name in ("dvc.yaml", "params.yaml", ".dvcignore"):
+        shutil.copy2(REPO / name, dest / name)
+    (dest / ".dvc").mkdir()
+    shutil.copy2(REPO / ".dvc" / "config", dest / ".dvc" / "config")
+    if params is not None:
+        (dest / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False), encoding="utf-8")
+    subprocess.run(["git", "init", "-q"], cwd=dest, check=True)
+    return dest

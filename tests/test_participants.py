@@ -13,16 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from typer.testing import CliRunner
 
-from forcelang import io
+from conftest import copy_project, repo_params
 from forcelang.cli import app
 from forcelang.participants import add_participant, next_free_id
 from forcelang.rawdata import RawDataError
 from forcelang.simulate import simulate_study
 
-REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
@@ -139,18 +137,7 @@ def test_adds_one_users_pickles_and_refuses_several(raw, tmp_path):
 
 @pytest.mark.slow
 def test_dvc_status_shows_ingest_changed_after_adding(tmp_path, src):
-    repo = tmp_path / "repo"
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-    for folder in ("forcelang", "stages"):
-        shutil.copytree(REPO / folder, repo / folder, ignore=ignore)
-    for name in ("dvc.yaml", "params.yaml"):
-        shutil.copy2(REPO / name, repo / name)
-    (repo / ".dvc").mkdir()
-    shutil.copy2(REPO / ".dvc" / "config", repo / ".dvc" / "config")
-    params = io.load_params(repo / "params.yaml")
-    params["tracking"]["enabled"] = False  # keep MLflow out of this test
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False), encoding="utf-8")
-    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
+    repo = copy_project(tmp_path / "repo", params=repo_params())  # tracking off: MLflow stays out of this test
     simulate_study(repo / "data" / "raw", participants=2, seed=0)
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", "FORCELANG_QUIET": "1"}
 

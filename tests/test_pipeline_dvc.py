@@ -7,7 +7,6 @@ read it (dvc.yaml's deps/params are truthful).
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +18,7 @@ import yaml
 
 from forcelang import io
 from forcelang.simulate import simulate_study
-from conftest import PACKAGED_ENCODER
+from conftest import copy_project, repo_params
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -30,18 +29,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture
 def repo_copy(tmp_path: Path) -> Path:
-    copy = tmp_path / "repo"
-    copy.mkdir()
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-    for folder in ("forcelang", "stages"):
-        shutil.copytree(REPO / folder, copy / folder, ignore=ignore)
-    for name in ("dvc.yaml", "params.yaml"):
-        shutil.copy2(REPO / name, copy / name)
-    (copy / ".dvc").mkdir()
-    shutil.copy2(REPO / ".dvc" / "config", copy / ".dvc" / "config")
-    set_params(copy, {("tracking", "enabled"): False,  # keep MLflow out of this test
-                      ("embed", "sbert_model"): PACKAGED_ENCODER, ("metrics", "sbert_model"): PACKAGED_ENCODER})
-    subprocess.run(["git", "init", "-q"], cwd=copy, check=True)
+    copy = copy_project(tmp_path / "repo", params=repo_params())  # tracking off: MLflow stays out of this test
     simulate_study(copy / "data" / "raw", participants=2, seed=0)
     return copy
 

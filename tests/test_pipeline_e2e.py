@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +19,7 @@ import pytest
 import yaml
 
 from forcelang.metrics import METRICS
-from conftest import with_packaged_encoder
+from conftest import copy_project, with_packaged_encoder
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -47,13 +46,7 @@ def stages_run(output: str) -> set[str]:
 def project(tmp_path_factory) -> Path:
     from forcelang.simulate import simulate_study
 
-    root = tmp_path_factory.mktemp("pipeline")
-    for name in ("dvc.yaml", "params.yaml"):
-        shutil.copy(REPO / name, root / name)
-    for folder in ("stages", "forcelang"):
-        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
-    (root / ".dvc").mkdir()
-    shutil.copy(REPO / ".dvc" / "config", root / ".dvc" / "config")
+    root = copy_project(tmp_path_factory.mktemp("pipeline"))
     simulate_study(root / "data" / "raw", participants=3, seed=0)
     trials = pd.concat(pd.read_csv(p / "trials.csv", keep_default_na=False) for p in (root / "data" / "raw").iterdir())
     trials = trials[trials.procedure == "phrase_to_force"]
@@ -70,7 +63,6 @@ def project(tmp_path_factory) -> Path:
     params["eval"]["ood_direction"]["words"] = sorted(set(trials.direction) - {""})[:2]
     params["tracking"]["enabled"] = False
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    subprocess.run(["git", "init", "-q"], cwd=root, check=True)
     (root / "repro.log").write_text(sh("dvc", "repro", cwd=root))
     return root
 

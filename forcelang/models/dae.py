@@ -20,7 +20,6 @@ margin form (``contrastive: margin``, :func:`margin_contrastive`). Translation: 
 
 from __future__ import annotations
 
-import os
 from typing import Sequence
 
 import numpy as np
@@ -119,16 +118,7 @@ class DAE(base.Translator):
         return p["k_r"] * l_rec + p["k_t"] * l_trans + p["k_z"] * self._contrastive(z_f.float(), z_p.float())
 
     def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "DAE":
-        impulse, phrases = base.check_pairs(impulse, phrases)
-        x_f, x_p, t_p = torch.from_numpy(impulse), self.codec.encode(phrases), self.codec.targets(phrases)
-        p = self.params
-        with training.seeded(p["seed"]):
-            nets = self._nets(x_f.shape[1])
-            self.loss_ = training.fit_full_batch(
-                nets, lambda: self.dae_loss(nets, x_f, x_p, t_p), epochs=p["epochs"], lr=p["lr"],
-                precision=p["precision"], progress=progress, desc=self.name)
-        self.nets_, self.force_dim_, self.n_train_ = nets, x_f.shape[1], len(x_f)
-        return self
+        return training.fit_translator(self, impulse, phrases, self.dae_loss, progress=progress)
 
     def force_to_phrase(self, impulse: np.ndarray) -> list[Phrase]:
         base.check_fitted(self)
@@ -141,12 +131,8 @@ class DAE(base.Translator):
         nets = self.nets_
         return training.predict(lambda v: nets.force_decoder(nets.phrase_encoder(v)), self.codec.encode(phrases)).numpy()
 
-    def save(self, path: str | os.PathLike) -> None:
-        training.save_fitted(self, path, architecture="dae")
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> "DAE":
-        return training.load_fitted(cls, path)
+    save = training.save_fitted  # weights.safetensors + config.json (+ phrase_table.npz)
+    load = classmethod(training.load_fitted)
 
 
 MODEL = DAE  # the translator ``architecture: dae`` names in params.yaml's ``models``

@@ -14,7 +14,6 @@ is the same as training them apart: they share no parameter and Adam's update is
 
 from __future__ import annotations
 
-import os
 from typing import Sequence
 
 import numpy as np
@@ -65,16 +64,7 @@ class DMLP(base.Translator):
         return self.codec.error(phrase_out, t_p) + F.mse_loss(force_out, x_f)
 
     def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "DMLP":
-        impulse, phrases = base.check_pairs(impulse, phrases)
-        x_f, x_p, t_p = torch.from_numpy(impulse), self.codec.encode(phrases), self.codec.targets(phrases)
-        p = self.params
-        with training.seeded(p["seed"]):
-            nets = self._nets(x_f.shape[1])
-            self.loss_ = training.fit_full_batch(
-                nets, lambda: self.dmlp_loss(nets, x_f, x_p, t_p), epochs=p["epochs"], lr=p["lr"],
-                precision=p["precision"], progress=progress, desc=self.name)
-        self.nets_, self.force_dim_, self.n_train_ = nets, x_f.shape[1], len(x_f)
-        return self
+        return training.fit_translator(self, impulse, phrases, self.dmlp_loss, progress=progress)
 
     def force_to_phrase(self, impulse: np.ndarray) -> list[Phrase]:
         base.check_fitted(self)
@@ -85,12 +75,8 @@ class DMLP(base.Translator):
         base.check_fitted(self)
         return training.predict(self.nets_.phrase_to_force, self.codec.encode(phrases)).numpy()
 
-    def save(self, path: str | os.PathLike) -> None:
-        training.save_fitted(self, path, architecture="dmlp")
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> "DMLP":
-        return training.load_fitted(cls, path)
+    save = training.save_fitted  # weights.safetensors + config.json (+ phrase_table.npz)
+    load = classmethod(training.load_fitted)
 
 
 MODEL = DMLP  # the translator ``architecture: dmlp`` names in params.yaml's ``models``

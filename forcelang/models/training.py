@@ -108,6 +108,21 @@ def fit_full_batch(
     return float(loss.detach())
 
 
+def fit_translator(model, impulse, phrases, loss: Callable[..., torch.Tensor], *, progress: bool):
+    """Fit a DMLP or DAE: check the pairs, encode them with the model's codec, build its nets (``model._nets``) and
+    minimise ``loss(nets, x_f, x_p, t_p)`` with :func:`fit_full_batch`, every draw from the model's ``seed``; sets
+    the learned state (``nets_``, ``force_dim_``, ``n_train_``, ``loss_``) and returns the model."""
+    impulse, phrases = base.check_pairs(impulse, phrases)
+    x_f, x_p, t_p = torch.from_numpy(impulse), model.codec.encode(phrases), model.codec.targets(phrases)
+    p = model.params
+    with seeded(p["seed"]):
+        nets = model._nets(x_f.shape[1])
+        model.loss_ = fit_full_batch(nets, lambda: loss(nets, x_f, x_p, t_p), epochs=p["epochs"], lr=p["lr"],
+                                     precision=p["precision"], progress=progress, desc=model.name)
+    model.nets_, model.force_dim_, model.n_train_ = nets, x_f.shape[1], len(x_f)
+    return model
+
+
 def predict(net: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> "torch.Tensor":
     """``net(x)`` without gradients (the nets are in eval mode after a fit: no dropout)."""
     with torch.inference_mode():
@@ -125,12 +140,14 @@ def load_weights(nets: nn.Module, path: str | os.PathLike) -> nn.Module:
     return nets.eval()
 
 
-def save_fitted(model: base.Translator, path: str | os.PathLike, *, architecture: str) -> None:
+def save_fitted(model: base.Translator, path: str | os.PathLike) -> None:
     """Save a fitted DMLP or DAE (``nets_``, ``params``, ``force_dim_``, ``n_train_``, ``loss_``) into folder
-    ``path``: ``weights.safetensors`` + ``config.json`` (+ ``phrase_table.npz`` for an SBERT model)."""
+    ``path``: ``weights.safetensors`` + ``config.json`` (+ ``phrase_table.npz`` for an SBERT model). The
+    architecture recorded is the model's module name (``dae`` for ``forcelang/models/dae.py``)."""
     base.check_fitted(model)
     Path(path).mkdir(parents=True, exist_ok=True)
     save_weights(model.nets_, path)
+    architecture = type(model).__module__.rsplit(".", 1)[-1]
     base.save_config(model, path, architecture=architecture, params=model.params, force_dim=model.force_dim_,
                      n_train=model.n_train_, final_loss=model.loss_)
 
