@@ -1,6 +1,6 @@
 """Benchmark: the in_distribution grid as the pipeline runs it vs a plain sequential loop, on the same data.
 
-(a) ``forcelang.evaluate.evaluate_setting`` for every model of ``eval.models`` (worker pool of ``eval.workers``, one
+(a) ``forcelang.evaluate.evaluate_setting`` for every model ``params.yaml`` declares (``models``; worker pool of ``eval.workers``, one
     torch thread per worker, metric words looked up in ``word_embeddings.npz``), exactly as the evaluate stages;
 (b) a plain loop in this process: each split, each model in turn with 2 torch threads, ModSim/DirSim by encoding the
     predicted and true words with SBERT once per test trial.
@@ -11,26 +11,26 @@ ratio, and the full protocol's extrapolated time from (a)'s per-split fit times 
 
     python bench/bench_grid.py --seeds 2 --epochs 64
 
-Needs ``data/processed/{profiles.npz,index.parquet,word_embeddings.npz,phrase_embeddings.npz}``
-(``dvc repro embed embed_words``).
+Needs the files ``paths.profiles``, ``paths.index``, ``paths.word_embeddings`` and ``paths.phrase_embeddings``
+(``dvc repro embed embed_words``), or files of those names in the folder ``--data``.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pandas as pd
+import typer
 
 from forcelang import io, metrics, sbert, vocab
-from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, resolve_workers, split_seed, uses_phrase_table
-from forcelang.models import binary_vector, make_model
+from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, resolve_workers, split_seed
+from forcelang.models import declared, make_model, phrase_vectors
 from forcelang.models.training import set_threads
-from forcelang.phrases import PhraseTable
 from forcelang.splits import make_splits
 
 FULL_EPOCHS = 1024
@@ -59,14 +59,13 @@ def plain_way(splits: list[dict], params: dict, inputs: Inputs, models: list[str
     index = pd.read_parquet(inputs.index)
     scale = index["scale"].to_numpy()[:, None]
     phrases = list(zip(index["modifier"], index["direction"]))
-    table = PhraseTable.from_npz(inputs.phrases)
+    vectors = {name: phrase_vectors(params, name, phrases, inputs.phrases) for name in models}
     encoder = sbert.load_encoder(params["metrics"]["sbert_model"])
     sims: dict[str, list[float]] = {name: [] for name in models}
     for i, split in enumerate(splits):
         train, test = np.asarray(split["train"]), np.asarray(split["test"])
         for name in models:
-            model = make_model(name, params[name], phrase_table=table if uses_phrase_table(name) else None,
-                               binary=binary_vector(params, phrases),
+            model = make_model(params, name, phrase_vectors=vectors[name],
                                seed=split_seed(params[name].get("seed", 0), "in_distribution", i))
             model.fit(impulse[train], [phrases[r] for r in train])
             pred = model.phrase_to_force([phrases[r] for r in test]) * scale[test]
@@ -91,36 +90,37 @@ def full_protocol_seconds(out: Path, models: list[str], params: dict, epochs: in
     return total / resolve_workers(params["eval"].get("workers", "auto"), n_splits)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--epochs", type=int, default=FULL_EPOCHS)
-    parser.add_argument("--data", type=Path, default=Path("data/processed"))
-    parser.add_argument("--loso", action="store_true", help="count loso splits in the full-protocol estimate")
-    args = parser.parse_args()
+def main(
+    seeds: int = typer.Option(2, "--seeds", help="in_distribution splits to run"),
+    epochs: int = typer.Option(FULL_EPOCHS, "--epochs", help="epochs per neural fit"),
+    data: Optional[Path] = typer.Option(None, "--data", help="folder holding the four input files under their "
+                                        "params.yaml names (default: the paths params.yaml gives)"),
+    loso: bool = typer.Option(False, "--loso", help="count loso splits in the full-protocol estimate"),
+) -> None:
     params = copy.deepcopy(io.load_params())
-    models = list(params["eval"]["models"])
+    models = list(declared(params))
     for model in models:
         if "epochs" in params[model]:
-            params[model]["epochs"] = args.epochs
-    inputs = Inputs(profiles=args.data / "profiles.npz", index=args.data / "index.parquet",
-                    words=args.data / "word_embeddings.npz", phrases=args.data / "phrase_embeddings.npz")
-    missing = [str(p) for p in (inputs.profiles, inputs.index, inputs.words, inputs.phrases) if not p.exists()]
+            params[model]["epochs"] = epochs
+    paths = {key: Path(params["paths"][key]) for key in ("profiles", "index", "word_embeddings", "phrase_embeddings")}
+    if data is not None:
+        paths = {key: data / path.name for key, path in paths.items()}
+    inputs = Inputs(profiles=paths["profiles"], index=paths["index"], words=paths["word_embeddings"],
+                    phrases=paths["phrase_embeddings"])
+    missing = [str(p) for p in paths.values() if not p.exists()]
     if missing:
         raise SystemExit(f"missing {missing}: run `dvc repro embed embed_words` first")
     index = pd.read_parquet(inputs.index)
     ev = params["eval"]
-    splits = make_splits(index, settings=["in_distribution"], seed=ev["seed"],
-                         in_distribution={**ev["in_distribution"], "seeds": args.seeds}, ood_modifier={},
-                         ood_direction={}, loso={})["in_distribution"]
+    splits = make_splits(index, "in_distribution", seed=ev["seed"], options={**ev["in_distribution"], "seeds": seeds})
     with tempfile.TemporaryDirectory() as tmp:
         a, sim_a = project_way(splits, params, inputs, models, Path(tmp))
         n_full = (FULL_SEEDS + len(set(index["modifier"]) - {""}) + len(set(index["direction"]) - {""})
-                  + (index["participant"].nunique() if args.loso else 0))
-        full = full_protocol_seconds(Path(tmp), models, params, args.epochs, n_full)
+                  + (index["participant"].nunique() if loso else 0))
+        full = full_protocol_seconds(Path(tmp), models, params, epochs, n_full)
     b, sim_b = plain_way(splits, params, inputs, models)
-    print(f"{len(index)} trials, {args.seeds} in_distribution splits x {len(models)} models, {args.epochs} epochs, "
-          f"workers={resolve_workers(ev.get('workers', 'auto'), args.seeds)}")
+    print(f"{len(index)} trials, {seeds} in_distribution splits x {len(models)} models, {epochs} epochs, "
+          f"workers={resolve_workers(ev.get('workers', 'auto'), seeds)}")
     print(f"(a) project (evaluate_setting, worker pool): {a:8.1f} s")
     print(f"(b) plain sequential loop, 2 threads:       {b:8.1f} s")
     print(f"ratio (b) / (a): {b / a:.2f}x")
@@ -130,4 +130,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

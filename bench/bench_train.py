@@ -4,13 +4,22 @@ Run from the repo root::
 
     python -m bench.bench_train [--epochs 1024] [--models DAE_S DAE_B ...] [--threads 1] [--reference-threads 2]
 
-Data: ``data/processed/profiles.npz`` + ``index.parquet`` (+ ``phrase_embeddings.npz``) when they exist, else a
-synthetic set of the same shape (420 ramps along random MVV directions, random 384-d phrase vectors). For every
-neural model it prints seconds per fit and achieved GFLOP/s of
+Models: those ``params.yaml`` declares (``models``), each built from its params section (``--epochs`` overrides
+``epochs``). Data: ``paths.profiles`` + ``paths.index`` (+ ``paths.phrase_embeddings``) when they exist, else a
+synthetic set of the same shape (420 ramps along random MVV directions over ``preprocess.steps`` instants, random
+384-d phrase vectors). For every model it prints seconds per fit and, for the neural ones (``dmlp``, ``dae``),
+achieved GFLOP/s of
 
-- ``ours fp32`` / ``ours bf16``: ``forcelang.models`` (``train.precision`` fp32 / bf16) on ``--threads`` threads;
-- ``plain``: a reference loop as one writes it first (``nn.Sequential`` + ``nn.Dropout`` + default
-  ``torch.optim.Adam``, ``zero_grad()``, ``loss.item()`` every epoch) on ``--reference-threads`` threads.
+- ``ours fp32`` / ``ours bf16``: the model's own ``fit`` (``train.precision`` fp32 / bf16) on ``--threads`` threads;
+- ``plain``: the same nets (``nn.Sequential`` of ``nn.Linear`` / activation / ``nn.Dropout``, same seed and loss
+  terms) trained by a loop as one writes it first, on ``--reference-threads`` threads.
+
+Our trainer is plain torch too, so the two differ only in the loop: ours uses fused Adam (``fused=True``; plain:
+torch's default, the multi-tensor ``foreach`` Adam), calls ``zero_grad(set_to_none=True)`` (plain: ``zero_grad()``,
+which sets the grads to None as well since torch 2.0), reads the loss back only every 16 epochs and only with a
+progress bar (never in these fits; once at the end; plain: ``loss.item()`` every epoch), runs each DAE decoder
+once on the stacked ``2n`` batch ``[z_f; z_p]`` (plain: twice on ``n`` rows, once per input), and wraps the
+forward pass in an autocast context (enabled for bf16 only).
 
 FLOPs are counted from the layer sizes only: ``2 * in * out`` per sample per linear layer forward, times 3 for
 forward + backward (nothing subtracted, e.g. for the first layer's unneeded input gradient); the DAE decoders run on
@@ -20,153 +29,162 @@ process CPU time (all threads), steadier than wall time on a shared machine. Tim
 
 from __future__ import annotations
 
-import argparse
+import copy
 import time
 from itertools import pairwise
 from pathlib import Path
+from typing import Any, List, Mapping, Optional
 
 import numpy as np
 import pandas as pd
 import torch
-from torch import nn
+import torch.nn.functional as F
+import typer
 
 from forcelang import io, vocab
-from forcelang.models import MODELS, make_model
-from forcelang.models.losses import info_nce, mse, slot_cross_entropy
-from forcelang.models.nets import BinaryCodec, SbertCodec
-from forcelang.models.training import set_threads
-from forcelang.phrases import BinaryVector, PhraseTable
+from forcelang.models import declared, make_model, phrase_vectors, spec
+from forcelang.models.base import PhraseVectors, Translator
+from forcelang.models.dmlp import DMLP
+from forcelang.models.training import multiplicative_noise, seeded, set_threads
+from forcelang.phrases import PhraseTable
 
-PROCESSED = Path("data/processed")
-NEURAL = ("DMLP_B", "DMLP_S", "DAE_B", "DAE_S")
+try:
+    from bench import _cli
+except ModuleNotFoundError:  # run as a file, python bench/bench_train.py
+    import _cli  # type: ignore[no-redef]
+
+NEURAL = ("dmlp", "dae")  # the architectures with a torch training loop (and a plain reference for it)
+SYNTHETIC_TRIALS, SYNTHETIC_DIM = 420, 384
 
 
-def load_data() -> tuple[np.ndarray, list[vocab.Phrase], PhraseTable, str]:
-    if (PROCESSED / "profiles.npz").is_file() and (PROCESSED / "phrase_embeddings.npz").is_file():
-        impulse = io.load_npz(PROCESSED / "profiles.npz")["impulse"]
-        index = pd.read_parquet(PROCESSED / "index.parquet", columns=["modifier", "direction"])
-        table = PhraseTable.from_npz(PROCESSED / "phrase_embeddings.npz")
-        return impulse, list(zip(index["modifier"], index["direction"])), table, "data/processed"
+def load_data(params: Mapping[str, Any]) -> tuple[np.ndarray, list[vocab.Phrase], PhraseTable, str]:
+    paths = params["paths"]
+    if Path(paths["profiles"]).is_file() and Path(paths["phrase_embeddings"]).is_file():
+        impulse = io.load_npz(paths["profiles"])["impulse"]
+        index = pd.read_parquet(paths["index"], columns=["modifier", "direction"])
+        table = PhraseTable.from_npz(paths["phrase_embeddings"])
+        return impulse, list(zip(index["modifier"], index["direction"])), table, str(Path(paths["profiles"]).parent)
+    n, steps, duration = SYNTHETIC_TRIALS, int(params["preprocess"]["steps"]), float(params["preprocess"]["duration"])
     rng = np.random.default_rng(0)
-    phrases = [vocab.MVV_PHRASES[i] for i in rng.integers(0, len(vocab.MVV_PHRASES) - 1, 420)]
-    t = np.linspace(4.0 / 256, 4.0, 256)
-    ramps = rng.uniform(0.2, 2.0, (420, 1)) * np.clip(t / rng.uniform(0.5, 3.0, (420, 1)), 0, 1)
+    phrases = [vocab.MVV_PHRASES[i] for i in rng.integers(0, len(vocab.MVV_PHRASES) - 1, n)]
+    t = np.linspace(duration / steps, duration, steps)
+    ramps = rng.uniform(0.2, 2.0, (n, 1)) * np.clip(t / rng.uniform(0.5, 3.0, (n, 1)), 0, 1)
     impulse = np.stack([vocab.direction_vector(d)[:, None] * r[None] for (_, d), r in zip(phrases, ramps)])
-    table = PhraseTable(phrases=vocab.MVV_PHRASES, vectors=rng.normal(size=(235, 384)), model="random-384")
-    return impulse.reshape(420, 768).astype(np.float32), phrases, table, "synthetic (420 x 768)"
+    table = PhraseTable(phrases=vocab.MVV_PHRASES, vectors=rng.normal(size=(len(vocab.MVV_PHRASES), SYNTHETIC_DIM)),
+                        model=f"random-{SYNTHETIC_DIM}")
+    return impulse.reshape(n, 3 * steps).astype(np.float32), phrases, table, f"synthetic ({n} x {3 * steps})"
 
 
-def layer_sizes(name: str, p: int) -> tuple[list[list[int]], list[list[int]]]:
-    """(nets run on n rows, nets run on 2n rows)."""
-    if name.startswith("DMLP"):
-        return [[768, 512, 128, p], [p, 512, 128, 768]], []
-    return [[768, 512, 128, 16], [p, 512, 128, 16]], [[16, 128, 512, 768], [16, 128, 512, p]]
+def layer_sizes(architecture: str, section: Mapping[str, Any], f: int, p: int) -> tuple[list[list[int]], ...]:
+    """(nets run on n rows, nets run on 2n rows) for ``f`` force values and ``p`` phrase values."""
+    hidden = [int(h) for h in section["hidden"]]
+    if architecture == "dmlp":
+        return [[f, *hidden, p], [p, *hidden, f]], []
+    down, up = [*hidden, int(section["latent_dim"])], [int(section["latent_dim"]), *reversed(hidden)]
+    return [[f, *down], [p, *down]], [[*up, f], [*up, p]]
 
 
-def flops_per_epoch(name: str, p: int, n: int) -> float:
-    once, twice = layer_sizes(name, p)
+def flops_per_epoch(architecture: str, section: Mapping[str, Any], f: int, p: int, n: int) -> float:
+    once, twice = layer_sizes(architecture, section, f, p)
     macs = lambda nets: sum(a * b for sizes in nets for a, b in pairwise(sizes))  # noqa: E731
     return 3 * 2 * (n * macs(once) + 2 * n * macs(twice))
 
 
+def build(params: Mapping[str, Any], name: str, vectors: PhraseVectors, *, epochs: int | None = None,
+          precision: str | None = None) -> Translator:
+    """Model ``name`` from its params section, with ``epochs`` / ``train.precision`` overridden where given."""
+    run = copy.deepcopy(dict(params))
+    if epochs is not None and "epochs" in run[name]:
+        run[name]["epochs"] = epochs
+    if precision is not None:
+        run["train"]["precision"] = precision
+    return make_model(run, name, phrase_vectors=vectors)
+
+
+def timed_fit(fit) -> tuple[float, float]:
+    """(wall seconds, process CPU seconds) of ``fit()``."""
+    start, cpu = time.perf_counter(), time.process_time()
+    fit()
+    return time.perf_counter() - start, time.process_time() - cpu
+
+
 # ---------------------------------------------------------------- the plain reference loop
-def sequential(sizes: list[int], dropout: float = 0.0) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(pairwise(sizes)):
-        layers.append(nn.Linear(a, b))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-            if dropout:
-                layers.append(nn.Dropout(dropout))
-    return nn.Sequential(*layers)
-
-
-def plain_fit(
-    name: str, impulse: np.ndarray, phrases: list[vocab.Phrase], table: PhraseTable, epochs: int
-) -> tuple[float, float]:
-    torch.manual_seed(0)
-    codec = SbertCodec(table) if name.endswith("_S") else BinaryCodec(BinaryVector.for_data("data_words", phrases),
-                                                                      "vector_mean")
+def plain_fit(model: Translator, impulse: np.ndarray, phrases: list[vocab.Phrase]) -> tuple[float, float]:
+    """Train ``model``'s nets (its own architecture, seed and loss terms) with the loop one writes first."""
+    codec, p = model.codec, model.params
     x_f, x_p, t_p = torch.from_numpy(impulse), codec.encode(phrases), codec.targets(phrases)
-    p = codec.dim
-    if name.startswith("DMLP"):
-        f2p, p2f = sequential([768, 512, 128, p]), sequential([p, 512, 128, 768])
-        model = nn.ModuleList([f2p, p2f])
+    with seeded(p["seed"]):
+        nets = model._nets(x_f.shape[1])
+        if isinstance(model, DMLP):
+            def loss_fn() -> torch.Tensor:
+                return model.dmlp_loss(nets, x_f, x_p, t_p)
+        else:
+            def loss_fn() -> torch.Tensor:  # each decoder called once per input, as the authors' code does
+                z_f, z_p = nets.force_encoder(multiplicative_noise(x_f, p["noise"])), nets.phrase_encoder(x_p)
+                rec = F.mse_loss(nets.force_decoder(z_f), x_f) + codec.error(nets.phrase_decoder(z_p), t_p)
+                trans = F.mse_loss(nets.force_decoder(z_p), x_f) + codec.error(nets.phrase_decoder(z_f), t_p)
+                return p["k_r"] * rec + p["k_t"] * trans + p["k_z"] * model._contrastive(z_f, z_p)
+        optimizer = torch.optim.Adam(nets.parameters(), lr=p["lr"])
+        nets.train()
 
-        def loss_fn() -> torch.Tensor:
-            noisy = x_f * torch.empty_like(x_f).uniform_(0.95, 1.05)
-            return codec.error(f2p(noisy), t_p) + mse(p2f(x_p), x_f)
-    else:
-        e_f, e_p = sequential([768, 512, 128, 16], 0.1), sequential([p, 512, 128, 16], 0.1)
-        d_f, d_p = sequential([16, 128, 512, 768]), sequential([16, 128, 512, p])
-        model = nn.ModuleList([e_f, e_p, d_f, d_p])
-
-        def loss_fn() -> torch.Tensor:
-            z_f = e_f(x_f * torch.empty_like(x_f).uniform_(0.95, 1.05))
-            z_p = e_p(x_p)
-            rec = mse(d_f(z_f), x_f) + codec.error(d_p(z_p), t_p)
-            trans = mse(d_f(z_p), x_f) + codec.error(d_p(z_f), t_p)
-            return rec + info_nce(z_f, z_p, temperature=0.1) + trans
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    model.train()
-    start, cpu = time.perf_counter(), time.process_time()
-    for _ in range(epochs):
-        optimizer.zero_grad()
-        loss = loss_fn()
-        loss.backward()
-        optimizer.step()
-        loss.item()
-    return time.perf_counter() - start, time.process_time() - cpu
+        def loop() -> None:
+            for _ in range(p["epochs"]):
+                optimizer.zero_grad()
+                loss = loss_fn()
+                loss.backward()
+                optimizer.step()
+                loss.item()
+        return timed_fit(loop)
 
 
-def ours_fit(name: str, impulse, phrases, table, epochs: int, precision: str) -> tuple[float, float]:
-    params = {"epochs": epochs} if name != "SVM_KNN" else {}
-    model = make_model(name, params, phrase_table=table, precision=precision if name != "SVM_KNN" else None)
-    start, cpu = time.perf_counter(), time.process_time()
-    model.fit(impulse, phrases)
-    return time.perf_counter() - start, time.process_time() - cpu
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--epochs", type=int, default=1024, help="epochs per fit (paper: 1024); seconds are scaled to 1024")
-    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
-    parser.add_argument("--threads", type=int, default=1, help="torch threads for this project's trainer")
-    parser.add_argument("--reference-threads", type=int, default=2, help="torch threads for the plain loop")
-    parser.add_argument("--no-reference", action="store_true", help="skip the plain loop")
-    args = parser.parse_args()
-
-    impulse, phrases, table, source = load_data()
-    n = len(impulse)
-    scale = 1024 / args.epochs
-    print(f"data: {source}, n = {n}; epochs per fit = {args.epochs} (seconds below scaled to 1024 epochs)")
+def main(
+    epochs: int = typer.Option(1024, "--epochs", help="epochs per fit (paper: 1024); seconds are scaled to 1024"),
+    models: Optional[List[str]] = typer.Option(None, "--models", help="models to time (default: every declared one)"),
+    threads: int = typer.Option(1, "--threads", help="torch threads for this project's trainer"),
+    reference_threads: int = typer.Option(2, "--reference-threads", help="torch threads for the plain loop"),
+    no_reference: bool = typer.Option(False, "--no-reference", help="skip the plain loop"),
+) -> None:
+    params = io.load_params()
+    names = list(models or declared(params))
+    for name in names:
+        spec(params, name)  # an undeclared name fails before anything runs
+    impulse, phrases, table, source = load_data(params)
+    n, f = impulse.shape
+    scale = 1024 / epochs
+    print(f"data: {source}, n = {n}; epochs per fit = {epochs} (seconds below scaled to 1024 epochs)")
     print(f"{'model':8} {'run':10} {'threads':>7} {'s/fit':>8} {'cpu s/fit':>9} {'ms/epoch':>9} {'GFLOP/s':>8}")
-    for name in args.models:
-        p = table.dim if name.endswith("_S") else BinaryVector.for_data("data_words", phrases).dim
+    for name in names:
+        architecture = spec(params, name).architecture
+        # a binary model's vector over the data's phrases; an SBERT model the table load_data gave (maybe synthetic)
+        sbert = spec(params, name).encoding == "sbert"
+        vectors = table if sbert else phrase_vectors(params, name, phrases, params["paths"]["phrase_embeddings"])
         runs: list[tuple[str, int, tuple[float, float]]] = []
-        set_threads(args.threads)
+        set_threads(threads)
         # every timed fit follows a 2-epoch warm-up fit of the same shapes (allocator, oneDNN kernel selection)
-        if name == "SVM_KNN":
-            runs.append(("ours", args.threads, ours_fit(name, impulse, phrases, table, args.epochs, "fp32")))
+        if architecture not in NEURAL:
+            model = build(params, name, vectors)
+            runs.append(("ours", threads, timed_fit(lambda: model.fit(impulse, phrases))))
         else:
             for precision in ("fp32", "bf16"):
-                ours_fit(name, impulse, phrases, table, 2, precision)
-                runs.append((f"ours {precision}", args.threads, ours_fit(name, impulse, phrases, table, args.epochs, precision)))
-            if not args.no_reference:
-                set_threads(args.reference_threads)
-                plain_fit(name, impulse, phrases, table, 2)
-                runs.append(("plain", args.reference_threads, plain_fit(name, impulse, phrases, table, args.epochs)))
-        for label, threads, (seconds, cpu) in runs:
-            if name == "SVM_KNN":
-                print(f"{name:8} {label:10} {threads:>7} {seconds:8.2f} {cpu:9.2f} {'-':>9} {'-':>8}")
+                build(params, name, vectors, epochs=2, precision=precision).fit(impulse, phrases)
+                model = build(params, name, vectors, epochs=epochs, precision=precision)
+                runs.append((f"ours {precision}", threads, timed_fit(lambda: model.fit(impulse, phrases))))
+            if not no_reference:
+                set_threads(reference_threads)
+                plain_fit(build(params, name, vectors, epochs=2, precision="fp32"), impulse, phrases)
+                model = build(params, name, vectors, epochs=epochs, precision="fp32")
+                runs.append(("plain", reference_threads, plain_fit(model, impulse, phrases)))
+        for label, n_threads, (seconds, cpu) in runs:
+            if architecture not in NEURAL:
+                print(f"{name:8} {label:10} {n_threads:>7} {seconds:8.2f} {cpu:9.2f} {'-':>9} {'-':>8}")
                 continue
-            per_epoch = seconds / args.epochs
-            gflops = flops_per_epoch(name, p, n) / per_epoch / 1e9
+            per_epoch = seconds / epochs
+            gflops = flops_per_epoch(architecture, params[name], f, model.codec.dim, n) / per_epoch / 1e9
             print(
-                f"{name:8} {label:10} {threads:>7} {seconds * scale:8.1f} {cpu * scale:9.1f} "
+                f"{name:8} {label:10} {n_threads:>7} {seconds * scale:8.1f} {cpu * scale:9.1f} "
                 f"{per_epoch * 1e3:9.1f} {gflops:8.1f}"
             )
 
 
 if __name__ == "__main__":
-    main()
+    _cli.run(main, variadic=["--models"])

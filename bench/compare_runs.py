@@ -10,20 +10,23 @@ same layout. Used for the side-by-side with the authors' code and for the varian
 
 *spread*: the sample standard deviation over splits (seed to seed for in_distribution, held-out word to held-out
 word for the ood settings); *beyond spread*: |difference| > the larger of the two spreads; *paired 95%*: the
-Student-t interval of the per-split differences (B - A) on the same splits.
+Student-t interval of the per-split differences (B - A) on the same splits. Rows follow the settings' order in A and
+the models' order of ``params.yaml``'s ``models`` (models it does not declare last).
 """
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
+from typing import Optional, Sequence, Tuple
 
 import pandas as pd
+import typer
 
+from forcelang import io
 from forcelang.metrics import METRICS
+from forcelang.models import declared
 from forcelang.report import mean_ci95
 
-MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_S"]
 KEYS = ["setting", "split", "model", "metric"]
 
 
@@ -31,7 +34,8 @@ def read(path: Path) -> pd.DataFrame:
     return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
 
 
-def compare(a: pd.DataFrame, b: pd.DataFrame) -> pd.DataFrame:
+def compare(a: pd.DataFrame, b: pd.DataFrame, models: Sequence[str]) -> pd.DataFrame:
+    """One row per (setting, model, metric) the two tables share; ``models`` orders the rows."""
     both = a[KEYS + ["value"]].merge(b[KEYS + ["value"]], on=KEYS, suffixes=("_a", "_b"))
     if both.empty:
         raise SystemExit("no (setting, split, model, metric) in common between the two tables")
@@ -45,7 +49,7 @@ def compare(a: pd.DataFrame, b: pd.DataFrame) -> pd.DataFrame:
     out = pd.DataFrame(rows)
     order = {s: i for i, s in enumerate(dict.fromkeys(a["setting"]))}
     out["_s"] = out["setting"].map(order)
-    out["_m"] = out["model"].map({m: i for i, m in enumerate(MODELS)})
+    out["_m"] = out["model"].map({m: i for i, m in enumerate(models)})
     out["_k"] = out["metric"].map({m: i for i, m in enumerate(METRICS)})
     return out.sort_values(["_s", "_m", "_k"]).drop(columns=["_s", "_m", "_k"]).reset_index(drop=True)
 
@@ -64,20 +68,19 @@ def markdown(table: pd.DataFrame, labels: tuple[str, str]) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("a", type=Path)
-    parser.add_argument("b", type=Path)
-    parser.add_argument("--labels", nargs=2, default=("A", "B"))
-    parser.add_argument("--out", type=Path, help="write the markdown tables here")
-    args = parser.parse_args()
-    table = compare(read(args.a), read(args.b))
-    text = markdown(table, tuple(args.labels))
+def main(
+    a: Path = typer.Argument(..., help="run A's per-split means (CSV or parquet)"),
+    b: Path = typer.Argument(..., help="run B's per-split means (CSV or parquet)"),
+    labels: Tuple[str, str] = typer.Option(("A", "B"), "--labels", help="column titles of A and B"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write the markdown tables here"),
+) -> None:
+    table = compare(read(a), read(b), list(declared(io.load_params())))
+    text = markdown(table, labels)
     print(text)
     print(f"cells beyond the spread: {int(table['beyond_spread'].sum())} of {len(table)}")
-    if args.out:
-        args.out.write_text(text, encoding="utf-8")
+    if out:
+        out.write_text(text, encoding="utf-8")
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

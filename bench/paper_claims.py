@@ -3,19 +3,24 @@
     python bench/paper_claims.py reports/metrics.json [--out claims.md]
 
 Each claim is an ordering of model means; the verdict says whether the means follow it and whether every
-comparison is *clear* (the two 95% intervals do not overlap).
+comparison is *clear* (the two 95% intervals do not overlap). The claims name the paper's five models (the authors'
+code's, ``forcelang.faithful.AUTHORS_MODELS``), not ``params.yaml``'s ``models``; the metrics file must hold all five.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
-NEURAL = ["DMLP_B", "DMLP_S", "DAE_B", "DAE_S"]
+import typer
+
+from forcelang.faithful import AUTHORS_MODELS
+from forcelang.metrics import METRICS
+
+# The paper's models, as its claims group them (not params.yaml's `models`: the claims are about these five).
+BASELINE, *NEURAL = AUTHORS_MODELS  # SVM_KNN; DMLP_B, DMLP_S, DAE_B, DAE_S
 BINARY, SBERT = ["DMLP_B", "DAE_B"], ["DMLP_S", "DAE_S"]
-METRICS = ["FPAcc", "FDAcc", "ModSim", "DirSim", "PhraseSim"]
 
 
 def better(summary: Mapping[str, Any], setting: str, metric: str, a: str, b: str) -> tuple[bool, bool]:
@@ -44,22 +49,22 @@ def claims(summary: Mapping[str, Any]) -> list[tuple[str, str, str]]:
     for setting in ("in_distribution", "ood_modifier", "ood_direction"):
         if setting not in summary:
             continue
-        pairs = [better(summary, setting, "FPAcc", m, "SVM_KNN") for m in NEURAL]
-        rows.append((f"{setting}: every neural model ahead of SVM_KNN on FPAcc", verdict(pairs),
-                     "; ".join(cell(summary, setting, m, "FPAcc") for m in ["SVM_KNN", *NEURAL])))
+        pairs = [better(summary, setting, "FPAcc", m, BASELINE) for m in NEURAL]
+        rows.append((f"{setting}: every neural model ahead of {BASELINE} on FPAcc", verdict(pairs),
+                     "; ".join(cell(summary, setting, m, "FPAcc") for m in AUTHORS_MODELS)))
     s = "in_distribution"
     if s in summary:
         pairs = [better(summary, s, metric, f"DAE_{e}", f"DMLP_{e}") for e in "BS" for metric in METRICS]
         rows.append(("in_distribution: DAE ahead of DMLP on every metric (B and S)", verdict(pairs),
-                     f"{sum(ok for ok, _ in pairs)} of 10 (model pair, metric) cells"))
+                     f"{sum(ok for ok, _ in pairs)} of {len(pairs)} (model pair, metric) cells"))
         for metric, paper in (("ModSim", 0.58), ("PhraseSim", 0.78)):
-            pairs = [better(summary, s, metric, "DAE_B", m) for m in ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_S"]]
+            pairs = [better(summary, s, metric, "DAE_B", m) for m in AUTHORS_MODELS if m != "DAE_B"]
             best = max(summary[s], key=lambda m: summary[s][m][metric]["mean"])
             rows.append((f"in_distribution: DAE_B has the best {metric} (paper: {paper})", verdict(pairs),
                          f"best: {cell(summary, s, best, metric)}; {cell(summary, s, 'DAE_B', metric)}"))
         pairs = [better(summary, s, metric, b, sb) for b, sb in zip(BINARY, SBERT) for metric in METRICS]
         rows.append(("in_distribution: binary ahead of SBERT (DMLP_B > DMLP_S, DAE_B > DAE_S)", verdict(pairs),
-                     f"{sum(ok for ok, _ in pairs)} of 10 (pair, metric) cells"))
+                     f"{sum(ok for ok, _ in pairs)} of {len(pairs)} (pair, metric) cells"))
     s = "ood_modifier"
     if s in summary:
         for model, metric, paper in (("DAE_S", "FPAcc", 5.41), ("DAE_B", "PhraseSim", 0.68)):
@@ -79,18 +84,17 @@ def claims(summary: Mapping[str, Any]) -> list[tuple[str, str, str]]:
     return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("metrics", type=Path)
-    parser.add_argument("--out", type=Path)
-    args = parser.parse_args()
-    rows = claims(json.loads(args.metrics.read_text()))
+def main(
+    metrics: Path = typer.Argument(..., help="a reports/metrics.json"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write the markdown table here"),
+) -> None:
+    rows = claims(json.loads(metrics.read_text()))
     text = "\n".join(["| the paper says | here | numbers (mean [95% interval]) |", "| --- | --- | --- |",
                       *(f"| {a} | {b} | {c} |" for a, b, c in rows)]) + "\n"
     print(text)
-    if args.out:
-        args.out.write_text(text, encoding="utf-8")
+    if out:
+        out.write_text(text, encoding="utf-8")
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)
