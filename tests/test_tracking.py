@@ -1,7 +1,7 @@
-"""forcelang.tracking against a real MLflow SQLite store: grouping, params, tags, metrics, artifacts, failures.
+"""forcelang.tracking against a real MLflow SQLite store: grouping, parent runs, params, tags, metrics, failures.
 
-The end-to-end test runs a real ``dvc repro`` in a temporary DVC repo whose two stages are tiny scripts calling
-``stage_run``, so it does not depend on the project's own stages.
+Stage code runs in this process (``stage_run`` blocks) or, where a fresh interpreter matters, as a tiny script in a
+subprocess; the end-to-end test runs a real ``dvc repro`` on a two-stage repo of such scripts.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import yaml
 from forcelang import tracking
 from forcelang.tracking import repo_root, select_params, stage_run
 
+REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 STAGE_SCRIPT = textwrap.dedent('''
     """A tiny pipeline stage: python stage.py NAME [--fail]; writes out_NAME.txt, logs like an evaluation stage."""
@@ -62,23 +63,28 @@ def write_project(root: Path, *, on_error: str = "warn", enabled: bool = True) -
     """A project folder with params.yaml, the stage script and a two-participant raw folder."""
     params = {
         "data": {"raw_dir": "data/raw"},
-        "embed": {"sbert_model": "embed-model"},
-        "metrics": {"sbert_model": "metric-model"},
         "MODEL": {"latent_dim": 16, "hidden": [8, 4]},
         "tracking": {"enabled": enabled, "experiment": "forcelang", "on_error": on_error},
     }
     (root / "params.yaml").write_text(yaml.safe_dump(params))
     (root / "stage.py").write_text(STAGE_SCRIPT)
     for participant in ("p00", "p01"):
-        folder = root / "data" / "raw" / participant
-        folder.mkdir(parents=True)
-        (folder / "trials.csv").write_text(f"trial,phrase\n0,{participant}\n")
+        add_participant(root, participant)
     return params
 
 
+def add_participant(root: Path, name: str) -> None:
+    folder = root / "data" / "raw" / name
+    folder.mkdir(parents=True)
+    (folder / "trials.csv").write_text(f"trial,phrase\n0,{name}\n")
+    (folder / "forces.csv").write_text("trial,t,fx\n0,0.0,1.0\n")
+
+
 def stage_env(store_uri: str | None = None) -> dict[str, str]:
+    """A stage's environment: no DVC or MLflow settings of ours, and this checkout's forcelang importable."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("DVC_", "MLFLOW_"))}
     env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
+    env["PYTHONPATH"] = str(REPO)
     if store_uri:
         env["MLFLOW_TRACKING_URI"] = store_uri
     return env
@@ -93,7 +99,17 @@ def client_for(uri: str):
 def all_runs(uri: str) -> list:
     client = client_for(uri)
     experiment = client.get_experiment_by_name("forcelang")
-    return [] if experiment is None else client.search_runs([experiment.experiment_id])
+    return [] if experiment is None else client.search_runs([experiment.experiment_id], max_results=1000)
+
+
+def of_kind(runs: list, kind: str) -> list:
+    return [r for r in runs if r.data.tags.get(tracking.KIND_TAG) == kind]
+
+
+def parent_of(runs: list, name: str) -> str:
+    """The parent run id of the run called ``name`` (the only one of that name)."""
+    [run] = [r for r in runs if r.info.run_name == name]
+    return run.data.tags["mlflow.parentRunId"]
 
 
 @pytest.fixture
@@ -101,13 +117,16 @@ def local_store(tmp_path, monkeypatch) -> str:
     """An in-process stage context: cwd = a fresh project, a temp SQLite store, no DVC environment."""
     for name in [k for k in os.environ if k.startswith("DVC_")]:
         monkeypatch.delenv(name)
-    for name, value in tracking.HTTP_ENV_DEFAULTS.items():
-        monkeypatch.setenv(name, value)
     uri = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     monkeypatch.chdir(tmp_path)
     write_project(tmp_path)
     return uri
+
+
+def run_stage(name: str, params: dict, **metrics: float) -> None:
+    with stage_run(name, params, keys=["MODEL"]) as run:
+        run.log_metrics(metrics or {"count": 1})
 
 
 def test_repo_root_resolves_dvc_temp_experiment_folder_to_the_repo(tmp_path, monkeypatch):
@@ -117,107 +136,161 @@ def test_repo_root_resolves_dvc_temp_experiment_folder_to_the_repo(tmp_path, mon
     (repo / "dvc.yaml").write_text("stages: {}\n")
     (temp_copy.parent / "dvc.yaml").write_text("stages: {}\n")
     monkeypatch.delenv("DVC_ROOT", raising=False)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     assert repo_root(temp_copy) == repo.resolve()
     monkeypatch.setenv("DVC_ROOT", str(temp_copy.parent))
     assert repo_root() == repo.resolve()
-    assert tracking.default_tracking_uri(repo) == f"sqlite:///{repo / 'mlflow.db'}?timeout={tracking.SQLITE_TIMEOUT_S}"
-    assert tracking.artifact_location(f"sqlite:///{repo}/mlflow.db?timeout=3", "forcelang") == (
-        (repo / "mlartifacts" / "forcelang").as_uri())
+    assert tracking.tracking_uri() == f"sqlite:///{repo.resolve() / 'mlflow.db'}?timeout={tracking.SQLITE_TIMEOUT_S}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://team-server:5000")
+    assert tracking.tracking_uri() == "http://team-server:5000"
 
 
 def test_select_params_flattens_the_stage_sections_to_dotted_keys():
-    params = {"DAE_B": {"latent_dim": 16, "hidden": [512, 128]}, "eval": {"loso": {"participants": "all"}}, "x": 1}
+    params = {"DAE_B": {"latent_dim": 16, "hidden": [512, 128]}, "eval": {"loso": {"participants": "all"}}, "x": 1,
+              "DAE_Bx": {"latent_dim": 3}}
     assert select_params(params, ["DAE_B", "eval.loso"]) == {
         "DAE_B.latent_dim": "16", "DAE_B.hidden": "[512, 128]", "eval.loso.participants": "all"}
-    assert select_params(params, None)["x"] == "1"
+    assert select_params(params, ["x"]) == {"x": "1"}
+    assert select_params(params, None)["DAE_Bx.latent_dim"] == "3"
     with pytest.raises(KeyError, match="eval.nope"):
         select_params(params, ["eval.nope"])
 
 
-def test_bad_tracking_section_names_the_key():
-    with pytest.raises(ValueError, match="tracking.on_error"):
-        with stage_run("x", {"tracking": {"on_error": "ignore"}}):
-            pass
+@pytest.mark.parametrize("section", [{"on_error": "ignore"}, {"enable": False}])
+def test_a_bad_tracking_section_is_refused_before_the_stage_runs(section):
+    with pytest.raises(ValueError, match="params.yaml tracking"):
+        with stage_run("x", {"tracking": section}):
+            pytest.fail("the stage body ran")
 
 
 def test_disabled_tracking_neither_imports_mlflow_nor_writes_a_store(tmp_path):
     write_project(tmp_path, enabled=False)
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
     code = textwrap.dedent("""
         import sys, yaml
+        from pathlib import Path
         from forcelang.tracking import stage_run
         with stage_run("x", yaml.safe_load(open("params.yaml")), keys=["MODEL"]) as run:
             run.log_metrics({"a": 1.0})
+            run.set_tags({"t": "v"})
+            run.log_artifacts("data")
             with run.nested("child") as child:
                 child.log_metrics({"b": 2.0}, step=1)
         assert "mlflow" not in sys.modules, "mlflow imported with tracking off"
+        try:
+            run.log_artifact("missing.txt")
+        except FileNotFoundError:
+            print("checked")
     """)
-    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=stage_env(f"sqlite:///{tmp_path}/m.db"),
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert not (tmp_path / "m.db").exists()
+    for uri in (f"sqlite:///{tmp_path}/m.db", None):  # an explicit store, and the default <repo>/mlflow.db
+        done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=stage_env(uri), capture_output=True,
+                              text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == "checked"
+    assert not (tmp_path / "m.db").exists() and not (tmp_path / "mlflow.db").exists()
+    assert not (tmp_path / "mlartifacts").exists()
 
 
-def test_stages_of_one_invocation_share_a_parent_with_params_tags_metrics_and_artifacts(local_store, tmp_path):
+def test_stages_of_one_configuration_share_a_parent_with_params_tags_metrics_and_artifacts(local_store, tmp_path):
     params = yaml.safe_load(Path("params.yaml").read_text())
+    client = client_for(local_store)
     for stage in ("first", "second"):
         with stage_run(stage, params, keys=["MODEL"]) as run:
+            parent_status = client.get_run(run._parent_id).info.status
             Path(f"{stage}.txt").write_text(stage)
             run.log_metrics({"count": 2})  # plain name: on the parent as <stage>.count
+            run.set_tags({"model": "DAE_B"})
             run.log_artifact(f"{stage}.txt", artifact_path="reports")
             with run.nested(f"in_distribution/{stage}", params={"setting": "in_distribution"}) as child:
                 for split in range(4):
                     child.log_metrics({"PhraseSim": split / 10}, step=split)  # per split: stays on the child
                 child.log_metrics({f"in_distribution.{stage}.PhraseSim": 0.15})
+        assert parent_status == "RUNNING"
 
     runs = {r.info.run_name: r for r in all_runs(local_store)}
-    parents = [r for r in runs.values() if r.data.tags[tracking.KIND_TAG] == "pipeline"]
-    assert len(parents) == 1 and len(runs) == 5
-    parent = parents[0]
-    assert parent.info.status == "FINISHED" and parent.data.params["MODEL.latent_dim"] == "16"
+    [parent] = of_kind(runs.values(), "pipeline")
+    assert len(runs) == 5 and parent.info.status == "FINISHED"
+    assert parent.data.params["MODEL.latent_dim"] == "16" and parent.data.params["data.raw_dir"] == "data/raw"
     assert parent.data.metrics == {"first.count": 2.0, "second.count": 2.0,
                                    "in_distribution.first.PhraseSim": 0.15, "in_distribution.second.PhraseSim": 0.15}
-    client = client_for(local_store)
+    assert parent.data.tags["data.participants"] == "p00,p01" and parent.data.tags["data.n_participants"] == "2"
+    assert len(parent.data.tags["data.fingerprint"]) == 64 and len(parent.data.tags[tracking.CONFIG_TAG]) == 20
+    assert "mlflow.parentRunId" not in parent.data.tags
     for stage in ("first", "second"):
         run, child = runs[stage], runs[f"in_distribution/{stage}"]
         assert run.data.tags["mlflow.parentRunId"] == parent.info.run_id
         assert child.data.tags["mlflow.parentRunId"] == run.info.run_id
+        assert (run.data.tags[tracking.KIND_TAG], child.data.tags[tracking.KIND_TAG]) == ("stage", "nested")
+        assert run.data.tags["dvc.stage"] == stage and run.data.tags["model"] == "DAE_B"
         assert run.data.params == {"MODEL.latent_dim": "16", "MODEL.hidden": "[8, 4]"}
+        assert child.data.params == {"setting": "in_distribution"}
         assert run.data.metrics == {"count": 2.0} and child.data.metrics == {
             "PhraseSim": 0.3, f"in_distribution.{stage}.PhraseSim": 0.15}
-        assert child.data.params == {**run.data.params, "setting": "in_distribution"}
-        for r in (run, child):
-            assert r.info.status == "FINISHED"
-            assert r.data.tags["dvc.stage"] == stage
-            assert r.data.tags["sbert.embed_model"] == "embed-model"
-            assert r.data.tags["sbert.metrics_model"] == "metric-model"
-            assert r.data.tags["data.participants"] == "p00,p01"
-            assert len(r.data.tags["data.fingerprint"]) == 64
         history = client.get_metric_history(child.info.run_id, "PhraseSim")
         assert [(m.step, m.value) for m in history] == [(0, 0.0), (1, 0.1), (2, 0.2), (3, 0.3)]
         assert [a.path for a in client.list_artifacts(run.info.run_id, "reports")] == [f"reports/{stage}.txt"]
         local = Path(client.download_artifacts(run.info.run_id, f"reports/{stage}.txt", str(tmp_path)))
         assert local.read_text() == stage
+    for r in runs.values():  # MLflow's own context tags, on every run
+        assert r.info.status == "FINISHED" and r.data.tags["mlflow.source.type"] == "LOCAL"
+        assert r.data.tags["mlflow.source.name"] and r.data.tags["mlflow.user"]
     artifact_root = client.get_experiment_by_name("forcelang").artifact_location
     assert artifact_root == (tmp_path / "store" / "mlartifacts" / "forcelang").as_uri()
 
 
+def test_a_new_parent_for_a_changed_param_data_set_or_experiment_and_for_a_rerun(local_store, tmp_path, monkeypatch):
+    params = yaml.safe_load(Path("params.yaml").read_text())
+    run_stage("first", params)
+    run_stage("second", params)
+    assert parent_of(all_runs(local_store), "first") == parent_of(all_runs(local_store), "second")
+
+    changed = {**params, "MODEL": {**params["MODEL"], "latent_dim": 32}}
+    run_stage("first", changed)  # a changed param: a parent of its own, holding the param's new value
+    runs = all_runs(local_store)
+    assert len(of_kind(runs, "pipeline")) == 2
+    [new_parent] = [r for r in of_kind(runs, "pipeline") if r.data.params["MODEL.latent_dim"] == "32"]
+    assert {r.info.run_name for r in runs if r.data.tags.get("mlflow.parentRunId") == new_parent.info.run_id} == {
+        "first"}
+
+    run_stage("first", changed)  # the same configuration reproduced again (dvc repro -f): a new parent ...
+    run_stage("second", changed)  # ... which the next stage joins, not the older one with the same key
+    runs = all_runs(local_store)
+    parents = sorted(of_kind(runs, "pipeline"), key=lambda r: r.info.start_time)
+    assert len(parents) == 3 and parents[2].data.tags[tracking.CONFIG_TAG] == parents[1].data.tags[tracking.CONFIG_TAG]
+    children = {p.info.run_id: sorted(r.info.run_name for r in runs
+                                      if r.data.tags.get("mlflow.parentRunId") == p.info.run_id) for p in parents}
+    assert [children[p.info.run_id] for p in parents] == [["first", "second"], ["first"], ["first", "second"]]
+
+    add_participant(tmp_path, "p02")  # new raw data: a new parent with the new fingerprint
+    run_stage("first", changed)
+    monkeypatch.setenv("DVC_EXP_NAME", "wide-latent")  # a DVC experiment: its own parent, named after it
+    run_stage("first", changed)
+    runs = all_runs(local_store)
+    parents = sorted(of_kind(runs, "pipeline"), key=lambda r: r.info.start_time)
+    assert len(parents) == 5 and len({p.data.tags[tracking.CONFIG_TAG] for p in parents}) == 4
+    assert parents[3].data.tags["data.participants"] == "p00,p01,p02"
+    assert parents[3].data.tags["data.fingerprint"] != parents[2].data.tags["data.fingerprint"]
+    assert parents[4].info.run_name == "wide-latent" and parents[4].data.tags["dvc.exp_name"] == "wide-latent"
+    assert all(p.info.status == "FINISHED" for p in parents)
+
+
 def test_a_stage_that_raises_ends_failed_and_the_error_passes_through(local_store):
     params = yaml.safe_load(Path("params.yaml").read_text())
-    with pytest.raises(ZeroDivisionError):
+    error = ZeroDivisionError("the stage's own")
+    with pytest.raises(ZeroDivisionError) as raised:
         with stage_run("broken", params, keys=["MODEL"]) as run:
             with run.nested("split-group"):
-                1 / 0
-    runs = {r.info.run_name: r.info.status for r in all_runs(local_store)}
-    assert runs.pop("broken") == "FAILED" and runs.pop("split-group") == "FAILED"
-    assert list(runs.values()) == ["FAILED"]  # the parent: a failed stage fails the pipeline run
-    with stage_run("after", params) as run:  # same invocation (dvc repro --keep-going): parent stays FAILED
-        run.log_metrics({"ok": 1})
+                raise error
+    assert raised.value is error
     statuses = {r.info.run_name: r.info.status for r in all_runs(local_store)}
-    assert statuses["after"] == "FINISHED" and sorted(statuses.values()).count("FAILED") == 3
-    with pytest.raises(SystemExit):
-        with stage_run("exits", params):
-            sys.exit(0)
-    assert {r.info.run_name: r.info.status for r in all_runs(local_store)}["exits"] == "FINISHED"
+    assert statuses.pop("broken") == "FAILED" and statuses.pop("split-group") == "FAILED"
+    assert list(statuses.values()) == ["FAILED"]  # the parent: a failed stage fails the pipeline run
+    run_stage("after", params)  # a later stage of the same configuration (dvc repro --keep-going) joins it ...
+    runs = all_runs(local_store)
+    [parent] = of_kind(runs, "pipeline")
+    assert parent_of(runs, "after") == parent.info.run_id
+    assert {r.info.run_name: r.info.status for r in runs}["after"] == "FINISHED"
+    assert parent.info.status == "FAILED"  # ... and the parent stays FAILED
 
 
 def _log_from_worker(run) -> None:
@@ -251,14 +324,23 @@ def test_unreachable_store_still_writes_the_stage_outputs(tmp_path, on_error):
     messages = [line for line in done.stderr.splitlines() if "MLflow tracking failed" in line]
     if on_error == "warn":
         assert done.returncode == 0, done.stderr
-        assert len(messages) == 1 and messages[0].startswith("forcelang.tracking: ")
+        assert len(messages) == 1 and messages[0].startswith("forcelang.tracking: "), done.stderr
     else:
         assert done.returncode != 0
-        assert len(messages) == 1 and messages[0].startswith("forcelang.tracking.TrackingError: ")
+        assert len(messages) == 1 and messages[0].startswith("forcelang.tracking.TrackingError: "), done.stderr
+
+
+def test_unreachable_store_never_hides_the_stages_own_error(tmp_path):
+    write_project(tmp_path, on_error="fail")
+    done = subprocess.run([sys.executable, "stage.py", "first", "--fail"], cwd=tmp_path, capture_output=True,
+                          text=True, env=stage_env(f"http://127.0.0.1:{closed_port()}"), timeout=120)
+    assert done.returncode != 0
+    assert done.stderr.strip().splitlines()[-1] == "RuntimeError: stage failed on purpose"
+    assert "TrackingError" not in done.stderr
 
 
 @pytest.mark.slow
-def test_dvc_repro_logs_one_parent_per_invocation_with_a_run_per_executed_stage(tmp_path):
+def test_dvc_repro_logs_one_parent_per_configuration_with_a_run_per_executed_stage(tmp_path):
     write_project(tmp_path)
     (tmp_path / "dvc.yaml").write_text(DVC_YAML)
     git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false"]
@@ -279,15 +361,13 @@ def test_dvc_repro_logs_one_parent_per_invocation_with_a_run_per_executed_stage(
 
     run(str(BIN / "dvc"), "repro")
     runs = all_runs(uri)
-    by_kind = {kind: [r for r in runs if r.data.tags[tracking.KIND_TAG] == kind] for kind in ("pipeline", "stage")}
-    assert len(by_kind["pipeline"]) == 1 and len(runs) == 5
-    parent = by_kind["pipeline"][0]
-    assert {r.info.run_name for r in by_kind["stage"]} == {"first", "second"}
-    assert all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in by_kind["stage"])
-    assert parent.info.status == "FINISHED"
-    for r in runs:
-        assert r.data.tags["git.commit"] == commit and r.data.tags["git.dirty"] in ("true", "false")
-        assert r.data.tags["data.participants"] == "p00,p01"
+    [parent] = of_kind(runs, "pipeline")
+    assert len(runs) == 5 and {r.info.run_name for r in of_kind(runs, "stage")} == {"first", "second"}
+    assert all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in of_kind(runs, "stage"))
+    assert parent.info.status == "FINISHED" and parent.data.tags["data.participants"] == "p00,p01"
+    for r in runs:  # the git commit as MLflow's start_run records it from the stage's script
+        assert r.data.tags["mlflow.source.git.commit"] == commit
+        assert r.data.tags["mlflow.source.name"] == "stage.py"
     assert parent.data.metrics["in_distribution.second.PhraseSim"] == 0.6
     assert parent.data.metrics["first.n_items"] == parent.data.metrics["second.n_items"] == 3
     assert (tmp_path / "mlartifacts" / "forcelang").is_dir()
@@ -300,6 +380,13 @@ def test_dvc_repro_logs_one_parent_per_invocation_with_a_run_per_executed_stage(
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     run(str(BIN / "dvc"), "repro")  # only `first` reads MODEL.latent_dim; `second` is cached on its output
     new = [r for r in all_runs(uri) if r.info.run_id not in {x.info.run_id for x in runs}]
-    new_parent = [r for r in new if r.data.tags[tracking.KIND_TAG] == "pipeline"]
-    assert len(new_parent) == 1 and new_parent[0].data.params["MODEL.latent_dim"] == "32"
-    assert sorted(r.info.run_name for r in new) == sorted(["in_distribution/first", "first", new_parent[0].info.run_name])
+    [new_parent] = of_kind(new, "pipeline")
+    assert new_parent.data.params["MODEL.latent_dim"] == "32"
+    assert sorted(r.info.run_name for r in new) == sorted(["in_distribution/first", "first", new_parent.info.run_name])
+
+    run(str(BIN / "dvc"), "repro", "-f")  # the same configuration forced again: a third parent with both stages
+    newest = [r for r in all_runs(uri) if r.info.run_id not in {x.info.run_id for x in runs + new}]
+    [third] = of_kind(newest, "pipeline")
+    assert third.data.tags[tracking.CONFIG_TAG] == new_parent.data.tags[tracking.CONFIG_TAG]
+    assert {r.info.run_name for r in of_kind(newest, "stage")} == {"first", "second"}
+    assert all(r.data.tags["mlflow.parentRunId"] == third.info.run_id for r in of_kind(newest, "stage"))

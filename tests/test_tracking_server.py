@@ -23,6 +23,7 @@ import pytest
 import yaml
 
 pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
 
 STAGE_SCRIPT = textwrap.dedent('''
     import sys
@@ -43,7 +44,7 @@ STAGE_SCRIPT = textwrap.dedent('''
                 child.log_metrics({"PhraseSim": 0.5 + 0.1 * split}, step=split)
             child.log_metrics({f"in_distribution.{name}.PhraseSim": 0.6})
 ''')
-# Stands in for `dvc repro`: tracking recognises the invocation by an ancestor process whose script is named dvc.
+# Stands in for `dvc repro`: two stage processes with the same configuration, so they share one pipeline run.
 FAKE_DVC = textwrap.dedent('''
     import subprocess, sys
     for stage in ("first", "second"):
@@ -87,10 +88,16 @@ def stop(server: subprocess.Popen) -> None:
             server.wait(timeout=30)
 
 
+def clean_env() -> dict[str, str]:
+    """No DVC or MLflow settings of ours, and this checkout's forcelang importable from the temporary repo."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("DVC_", "MLFLOW_"))}
+    return {**env, "PYTHONPATH": str(REPO)}
+
+
 def run_pipeline(root: Path, experiment: str, tracking_uri: str | None) -> None:
     params = {"MODEL": {"latent_dim": 16}, "tracking": {"experiment": experiment}}
     (root / "params.yaml").write_text(yaml.safe_dump(params))
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("DVC_", "MLFLOW_"))}
+    env = clean_env()
     if tracking_uri:
         env["MLFLOW_TRACKING_URI"] = tracking_uri
     done = subprocess.run([sys.executable, str(root / "bin" / "dvc")], cwd=root, env=env, capture_output=True,
@@ -132,7 +139,7 @@ def test_mlflow_server_serves_runs_logged_directly_and_over_http(tmp_path):
 
     port = free_port()
     base, log = f"http://127.0.0.1:{port}", tmp_path / "server.log"
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("DVC_", "MLFLOW_"))}
+    env = clean_env()
     with open(log, "w") as log_file:
         server = subprocess.Popen([sys.executable, "-m", "forcelang.tracking_ui", "--port", str(port)], cwd=tmp_path,
                                   env=env, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
