@@ -7,10 +7,11 @@ server reads directly; experiments created from the UI get ``mlflow-artifacts:/`
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from pathlib import Path
+
+import typer
 
 from forcelang.tracking import ARTIFACTS_DIR, STORE_FILE, repo_root
 
@@ -27,20 +28,29 @@ def server_command(*, root: Path, host: str = "127.0.0.1", port: int = 5000, wor
     ]
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m forcelang.tracking_ui", description=__doc__.splitlines()[0])
-    parser.add_argument("--port", type=int, default=5000)
-    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback only)")
-    parser.add_argument("--workers", type=int, default=1)
-    args = parser.parse_args(argv)
+app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+
+
+@app.command()
+def serve(
+    port: int = typer.Option(5000, "--port", help="Port to serve the UI on."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind (default: loopback only)."),
+    workers: int = typer.Option(1, "--workers", help="Number of server worker processes."),
+) -> None:
+    """Serve the MLflow UI on this repository's tracking store; the server takes this process over."""
     root = repo_root()
     (root / ARTIFACTS_DIR).mkdir(exist_ok=True)
     if os.environ.get("MLFLOW_TRACKING_URI"):
-        print(f"note: MLFLOW_TRACKING_URI={os.environ['MLFLOW_TRACKING_URI']} is set, so stages log there, "
-              f"not to this UI's store {root / STORE_FILE}", file=sys.stderr)
-    print(f"MLflow UI: http://{args.host}:{args.port}  (store {root / STORE_FILE}; Ctrl-C stops it)", flush=True)
-    command = server_command(root=root, host=args.host, port=args.port, workers=args.workers)
+        typer.echo(f"note: MLFLOW_TRACKING_URI={os.environ['MLFLOW_TRACKING_URI']} is set, so stages log there, "
+                   f"not to this UI's store {root / STORE_FILE}", err=True)
+    typer.echo(f"MLflow UI: http://{host}:{port}  (store {root / STORE_FILE}; Ctrl-C stops it)")
+    sys.stdout.flush()
+    command = server_command(root=root, host=host, port=port, workers=workers)
     os.execv(command[0], command)  # the server takes this process over: Ctrl-C and signals reach it directly
+
+
+def main(argv: list[str] | None = None) -> None:
+    app(argv, prog_name="python -m forcelang.tracking_ui")
 
 
 if __name__ == "__main__":
