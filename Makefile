@@ -42,8 +42,8 @@ repro-improvements: install
 	$(BIN)/dvc exp run -n improvements $$($(BIN)/forcelang exp-args params/improvements.yaml)
 
 bench: install
-	$(BIN)/python bench/bench_train.py
-	$(BIN)/python bench/bench_grid.py
+	$(BIN)/python -m bench.bench_train
+	$(BIN)/python -m bench.bench_grid
 
 mlflow-ui: install
 	$(BIN)/python -m forcelang.tracking_ui --port $(PORT)

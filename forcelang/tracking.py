@@ -138,7 +138,7 @@ class StageRun:
 def stage_run(stage: str, params: Mapping[str, Any], *, keys: list[str] | None = None) -> Iterator[StageRun]:
     """Run ``stage`` (named ``DVC_STAGE`` when DVC runs it) as a child of its pipeline run (see Grouping), which is
     RUNNING meanwhile, then FINISHED, or FAILED for good once a stage of it raised."""
-    config = {"enabled": True, "experiment": "forcelang", "on_error": "warn", **(params.get("tracking") or {})}
+    config = dict(params.get("tracking") or {})  # params.yaml holds every key: no defaults here
     if set(config) != {"enabled", "experiment", "on_error"} or config["on_error"] not in ("warn", "fail"):
         raise ValueError(f"params.yaml tracking: expected enabled, experiment and on_error (warn|fail), got {config}")
     store, stage, stage_params = _Store(config), os.environ.get("DVC_STAGE") or stage, select_params(params, keys)

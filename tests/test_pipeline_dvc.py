@@ -1,7 +1,7 @@
 """``dvc repro`` of ingest -> normalize -> resample in a temporary copy of the repository.
 
-Checks the outputs, that a second repro runs nothing, and that a params change reruns exactly the stages that
-read it (dvc.yaml's deps/params are truthful).
+Checks the outputs, that a second repro runs nothing, and that a params change (a path included) reruns exactly
+the stages that read it (dvc.yaml's deps/params are truthful).
 """
 
 from __future__ import annotations
@@ -78,5 +78,10 @@ def test_repro_then_noop_then_only_touched_stages(repo_copy: Path):
     set_params(repo_copy, {("data", "procedures"): ["phrase_to_force", "force_to_phrase"]})
     assert ran(dvc(repo_copy, "repro", *TARGETS)) == {"normalize", "resample"}
     assert len(pd.read_parquet(repo_copy / "data/processed/index.parquet")) == 2 * n
+
+    # a path is a param too: moving the normalized table reruns its writer and its reader, which find it there
+    set_params(repo_copy, {("paths", "normalized"): "data/elsewhere/normalized.parquet"})
+    assert ran(dvc(repo_copy, "repro", *TARGETS)) == {"normalize", "resample"}
+    assert (repo_copy / "data/elsewhere/normalized.parquet").is_file()
 
     assert {p: p.read_bytes() for p in (repo_copy / "data" / "raw").rglob("*.csv")} == raw_before

@@ -150,7 +150,7 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     stage_runs = {r.info.run_name: r for r in runs if kinds[r.info.run_id] == "stage"}
     assert set(stage_runs) == dae_s | downstream
     assert all(r.data.tags["mlflow.parentRunId"] == pipeline.info.run_id for r in stage_runs.values())
-    assert stage_runs["train@DAE_S"].data.params["DAE_S.lr"] == "0.002"
+    assert stage_runs["train_s@DAE_S"].data.params["DAE_S.lr"] == "0.002"
     assert pipeline.data.metrics["in_distribution.DAE_S.PhraseSim"] == pytest.approx(
         json.loads((project / "reports" / "metrics.json").read_text())["in_distribution"]["DAE_S"]["PhraseSim"]["mean"])
 
@@ -163,4 +163,4 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
 
     artifacts = {a.path for a in client.list_artifacts(stage_runs["report"].info.run_id)}
     assert {"figures", "metrics.json"} <= artifacts
-    assert client.list_artifacts(stage_runs["train@DAE_S"].info.run_id, "models/DAE_S")
+    assert client.list_artifacts(stage_runs["train_s@DAE_S"].info.run_id, "models/DAE_S")

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from forcelang import vocab
 from forcelang.cli import app
+from forcelang.rawdata import validate_participant
 from forcelang.simulate import BASIC_DIRECTIONS, DIRECTION_SYNONYMS, TRIALS_PER_PROCEDURE, simulate_study
 
 TRIAL_COLUMNS = ["procedure", "trial", "phrase", "modifier", "direction"]
@@ -80,10 +81,9 @@ def test_layout_matches_spec(study):
 
 
 def test_output_passes_raw_validation(study):
-    rawdata = pytest.importorskip("forcelang.rawdata")
     root, _, _ = study
     for folder in sorted(root.iterdir()):
-        assert rawdata.validate_participant(folder) == []
+        assert validate_participant(folder) == []
 
 
 def test_phrase_to_force_prompts(study):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import DIGITIZED, tree_digest, valid_rows, write_participant
+from conftest import tree_digest, valid_rows, write_participant
 from forcelang.cli import app
 from forcelang.rawdata import (
     ISSUE_COLUMNS,
@@ -107,16 +107,15 @@ DIGITIZED_COUNTS = {  # the table of the digitized data's README
 }
 
 
-@pytest.mark.skipif(not DIGITIZED.is_dir(), reason="digitized data not present beside the repository")
-def test_digitized_data_ingests_with_zero_problems_and_the_readme_counts():
-    table, issues = load_raw(DIGITIZED)
+def test_digitized_data_ingests_with_zero_problems_and_the_readme_counts(digitized):
+    table, issues = load_raw(digitized)
     assert issues.empty
     counts = table.groupby(["participant", "procedure"]).size().unstack()
     assert {p: (counts.at[p, "phrase_to_force"], counts.at[p, "force_to_phrase"]) for p in counts.index} \
         == DIGITIZED_COUNTS
     assert (table["procedure"] == "phrase_to_force").sum() == 336
     assert (table["procedure"] == "force_to_phrase").sum() == 318
-    assert table["t"].map(len).sum() == sum(len(open(f).readlines()) - 1 for f in DIGITIZED.glob("p*/forces.csv"))
+    assert table["t"].map(len).sum() == sum(len(open(f).readlines()) - 1 for f in digitized.glob("p*/forces.csv"))
     assert table.iloc[0]["t"][0] == 0.0 and float(table["t"].map(lambda t: t[-1]).max()) > 6.0
 
 

@@ -95,7 +95,7 @@ def clean_env() -> dict[str, str]:
 
 
 def run_pipeline(root: Path, experiment: str, tracking_uri: str | None) -> None:
-    params = {"MODEL": {"latent_dim": 16}, "tracking": {"experiment": experiment}}
+    params = {"MODEL": {"latent_dim": 16}, "tracking": {"enabled": True, "experiment": experiment, "on_error": "fail"}}
     (root / "params.yaml").write_text(yaml.safe_dump(params))
     env = clean_env()
     if tracking_uri:
