@@ -59,7 +59,7 @@ def plain_way(splits: list[dict], params: dict, inputs: Inputs, models: list[str
     index = pd.read_parquet(inputs.index)
     scale = index["scale"].to_numpy()[:, None]
     phrases = list(zip(index["modifier"], index["direction"]))
-    vectors = {name: phrase_vectors(params, name, phrases, inputs.phrases) for name in models}
+    vectors = {name: phrase_vectors(params, name, phrases, inputs.phrase_table) for name in models}
     encoder = sbert.load_encoder(params["metrics"]["sbert_model"])
     sims: dict[str, list[float]] = {name: [] for name in models}
     for i, split in enumerate(splits):
@@ -106,7 +106,7 @@ def main(
     if data is not None:
         paths = {key: data / path.name for key, path in paths.items()}
     inputs = Inputs(profiles=paths["profiles"], index=paths["index"], words=paths["word_embeddings"],
-                    phrases=paths["phrase_embeddings"])
+                    phrase_table=paths["phrase_embeddings"])
     missing = [str(p) for p in paths.values() if not p.exists()]
     if missing:
         raise SystemExit(f"missing {missing}: run `dvc repro embed embed_words` first")

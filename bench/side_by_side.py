@@ -62,7 +62,7 @@ def main(
         for model in names:
             start = time.perf_counter()
             inputs = Inputs(profiles=paths["profiles"], index=paths["index"], words=paths["word_embeddings"],
-                            phrases=paths["phrase_embeddings"] if spec(params, model).encoding == "sbert" else None)
+                            phrase_table=paths["phrase_embeddings"] if spec(params, model).encoding == "sbert" else None)
             summary = evaluate_setting(setting, model, splits=splits, params=params, inputs=inputs,
                                        out_dir=out / setting / model, workers=params["eval"]["workers"])
             frames.append(summary.split_means)

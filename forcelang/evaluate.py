@@ -46,18 +46,18 @@ CHECKPOINTS = "checkpoints"
 
 @dataclass(frozen=True)
 class Inputs:
-    """The files an evaluation reads (``phrases``, the SBERT phrase table, only for the SBERT models)."""
+    """The files an evaluation reads (``phrase_table`` only for the SBERT models)."""
 
     profiles: Path
     index: Path
     words: Path
-    phrases: Path | None = None
+    phrase_table: Path | None = None
 
     def hashes(self) -> dict[str, str]:
         """sha256 of each input file's content, by role."""
         files = {"profiles": self.profiles, "index": self.index, "words": self.words}
-        if self.phrases is not None:
-            files["phrases"] = self.phrases
+        if self.phrase_table is not None:
+            files["phrase_table"] = self.phrase_table
         out = {}
         for role, path in files.items():
             with open(path, "rb") as fh:
@@ -114,7 +114,7 @@ def _load_data(inputs: Inputs, _hashes: tuple) -> dict[str, Any]:
         "index": index,
         "position": pd.Index(index["row"].to_numpy()),
         "words": metrics.WordTable.from_npz(inputs.words),
-        "phrases": PhraseTable.from_npz(inputs.phrases) if inputs.phrases is not None else None,
+        "phrase_table": PhraseTable.from_npz(inputs.phrase_table) if inputs.phrase_table is not None else None,
     }
 
 
@@ -135,7 +135,7 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     index = data["index"]
     phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
     start = time.perf_counter()
-    vectors = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else data["phrases"]
+    vectors = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else data["phrase_table"]
     model = make_model(task["params"], task["model"], phrase_vectors=vectors, seed=task["seed"])
     model.fit(data["impulse"][train], [phrases[i] for i in train])
     fit_seconds = time.perf_counter() - start
@@ -214,7 +214,7 @@ def evaluate_setting(
     sbert = spec(params, model).encoding == "sbert"
     if not splits:
         raise ValueError(f"splits: setting {setting!r} has no splits")
-    if sbert and inputs.phrases is None:
+    if sbert and inputs.phrase_table is None:
         raise ValueError(f"{model} needs the SBERT phrase table (paths.phrase_embeddings)")
     if not sbert:
         inputs = Inputs(profiles=inputs.profiles, index=inputs.index, words=inputs.words)

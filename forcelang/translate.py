@@ -1,12 +1,13 @@
 """The Python API behind ``forcelang translate`` and ``forcelang describe``: trained translators used on new input.
 
-Where it sits: at the end of the data flow, ``train_{b,s}@MODEL -> models/<MODEL>/ -> ForceLanguage``. ``translate`` maps an
-open-vocabulary text to its MVV phrase (SPEC §4: SBERT similarity above ``translate.sigma``, else the empty phrase)
-and the phrase to a 256-step force profile in newtons; ``describe`` reads a force recording, preprocesses it exactly
-as the pipeline does (``preprocess.*``) and returns the model's phrase.
+Where it sits: at the end of the data flow, ``train_{b,s}@MODEL -> models/<MODEL>/ -> ForceLanguage``.
+``translate`` maps an open-vocabulary text to its MVV phrase (SPEC §4: SBERT similarity above ``translate.sigma``,
+else the empty phrase) and the phrase to a force profile in newtons (the model's steps, 256 by default);
+``describe`` reads a force recording, preprocesses it exactly as the pipeline does (``preprocess.*``) and returns
+the model's phrase.
 
 Units: models work in the pipeline's scaled units. A predicted impulse is mapped back to newtons with a reference
-scale, the median participant scale of the normalize stage (``data/interim/norm_stats.csv`` of the project that
+scale, the median participant scale of the normalize stage (``paths.norm_stats`` of the project that
 trained the model), i.e. a typical participant's strength. A recording to describe is divided by its own statistic
 (its largest |F| for ``preprocess.normalize: max_abs``, its RMS for ``rms``, 1 for ``none``): one recording is
 treated as one participant, as the normalize stage treats each participant's trials. The empty phrase yields a zero

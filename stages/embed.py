@@ -10,10 +10,12 @@ from __future__ import annotations
 import time
 
 import pandas as pd
+import typer
 
 from forcelang import io, sbert
 from forcelang.phrases import PhraseTable, dataset_texts
 from forcelang.tracking import stage_run
+
 
 def main() -> None:
     params = io.load_params()
@@ -39,4 +41,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -8,10 +8,12 @@ In: params ``metrics.sbert_model``, ``metrics.direction_join``. Out: ``paths.wor
 from __future__ import annotations
 
 import numpy as np
+import typer
 
 from forcelang import io, sbert
 from forcelang.phrases import metric_words
 from forcelang.tracking import stage_run
+
 
 def main() -> None:
     params = io.load_params()
@@ -20,11 +22,11 @@ def main() -> None:
         join = str(params["metrics"]["direction_join"])
         words = metric_words(join)
         vectors = sbert.encode(sbert.load_encoder(name), words)
-        io.save_npz(params["paths"]["word_embeddings"], word=np.array(words, dtype=str), vector=vectors, model=np.array(sbert.model_id(name)),
-                    direction_join=np.array(join))
+        io.save_npz(params["paths"]["word_embeddings"], word=np.array(words, dtype=str), vector=vectors,
+                    model=np.array(sbert.model_id(name)), direction_join=np.array(join))
         run.set_tags({"metrics_sbert_model": sbert.model_id(name), "metrics_direction_join": join})
         run.log_metrics({"words": len(words), "dim": int(vectors.shape[1])})
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

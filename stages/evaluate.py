@@ -27,7 +27,7 @@ def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
         profiles=Path(paths["profiles"]),
         index=Path(paths["index"]),
         words=Path(paths["word_embeddings"]),
-        phrases=Path(paths["phrase_embeddings"]) if spec(params, model).encoding == "sbert" else None,
+        phrase_table=Path(paths["phrase_embeddings"]) if spec(params, model).encoding == "sbert" else None,
     )
     with tracking.stage_run(f"evaluate@{setting}-{model}", params, keys=[model, "train", "binary"]) as run:
         summary = evaluate_setting(

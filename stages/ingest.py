@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import sys
 
+import typer
+
 from forcelang import io
 from forcelang.rawdata import Problem, RawDataError, issues_frame, load_raw
 from forcelang.tracking import stage_run
+
 
 def main() -> None:
     params = io.load_params()
@@ -48,4 +51,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -1,15 +1,18 @@
 """Stage ``normalize``: keep ``data.procedures`` and scale each participant's forces (SPEC §3).
 
-In: ``paths.trials``. Out: ``paths.normalized`` (forces / scale) and ``paths.norm_stats`` (``participant,method,scale``, the numbers that map back to newtons).
+In: ``paths.trials``. Out: ``paths.normalized`` (forces / scale) and ``paths.norm_stats``
+(``participant,method,scale``, the numbers that map back to newtons).
 """
 
 from __future__ import annotations
 
 import pandas as pd
+import typer
 
 from forcelang import io
 from forcelang.preprocess import normalize
 from forcelang.tracking import stage_run
+
 
 def main() -> None:
     params = io.load_params()
@@ -33,4 +36,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

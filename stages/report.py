@@ -3,6 +3,8 @@ figures/, examples.csv, README.md."""
 
 from __future__ import annotations
 
+import typer
+
 from forcelang import faithful, io, tracking
 from forcelang.models import declared
 from forcelang.report import write_report
@@ -38,4 +40,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

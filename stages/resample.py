@@ -7,10 +7,12 @@ In: ``paths.normalized``, ``paths.norm_stats``. Out: ``paths.profiles`` (``impul
 from __future__ import annotations
 
 import pandas as pd
+import typer
 
 from forcelang import io
 from forcelang.preprocess import profiles
 from forcelang.tracking import stage_run
+
 
 def main() -> None:
     params = io.load_params()
@@ -30,4 +32,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -38,7 +38,7 @@ def data(tmp_path) -> tuple[Inputs, pd.DataFrame]:
     PhraseTable(phrases=vocab.MVV_PHRASES, vectors=rng.normal(size=(235, 6)), model="random").save_npz(
         tmp_path / "phrases.npz")
     inputs = Inputs(profiles=tmp_path / "profiles.npz", index=tmp_path / "index.parquet",
-                    words=tmp_path / "words.npz", phrases=tmp_path / "phrases.npz")
+                    words=tmp_path / "words.npz", phrase_table=tmp_path / "phrases.npz")
     return inputs, index
 
 

@@ -129,7 +129,8 @@ class DAE(base.Translator):
     def phrase_to_force(self, phrases: Sequence[Phrase]) -> np.ndarray:
         base.check_fitted(self)
         nets = self.nets_
-        return training.predict(lambda v: nets.force_decoder(nets.phrase_encoder(v)), self.codec.encode(phrases)).numpy()
+        x = self.codec.encode(phrases)
+        return training.predict(lambda v: nets.force_decoder(nets.phrase_encoder(v)), x).numpy()
 
     save = training.save_fitted  # weights.safetensors + config.json (+ phrase_table.npz)
     load = classmethod(training.load_fitted)

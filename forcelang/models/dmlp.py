@@ -3,8 +3,8 @@
 Nets (``hidden = [512, 128]``, nothing on the output; ``F = 3 * steps``, ``P`` = the binary vector's length or the
 SBERT dimension), as the authors' ``MLPModel``::
 
-    force_to_phrase: F -> 512 -> 128 -> P    SiLU (``activation_force_to_phrase``), dropout ``dropout_force_to_phrase`` (0)
-    phrase_to_force: P -> 512 -> 128 -> F    ReLU, dropout ``dropout_phrase_to_force`` (0.1) after each hidden layer
+    force_to_phrase: F -> 512 -> 128 -> P    SiLU (activation_force_to_phrase), dropout_force_to_phrase (0)
+    phrase_to_force: P -> 512 -> 128 -> F    ReLU, dropout_phrase_to_force (0.1) after each hidden layer
 
 Loss per epoch (full batch), :meth:`DMLP.dmlp_loss`: ``err(force_to_phrase(noisy x_f), x_p) +
 mse(phrase_to_force(x_p), x_f)``; ``err`` is the phrase codec's error (``phrase_codecs.py``) and the force inputs are
