@@ -16,6 +16,11 @@ after a failure or an uncommitted edit) and the stage starts a new parent, as a 
 or experiment name does. No process inspection and no state file, so a crash cannot mislead the next run.
 MLflow's ``start_run`` sets the ``mlflow.parentRunId`` and ``mlflow.source.*`` tags of every run.
 
+Endings: a stage that returns ends FINISHED, one that raises FAILED, one stopped by SIGTERM or Ctrl-C KILLED. A run
+whose process was killed outright (SIGKILL, a crash of the machine) stays RUNNING in the store; every run records
+its host and pid (``forcelang.host``, ``forcelang.pid``), and the next stage on that host marks KILLED every RUNNING
+run whose process is gone.
+
 A failing store prints one message to stderr and turns the remaining calls into no-ops (``tracking.on_error:
 warn``), or raises ``TrackingError`` after the stage's body (``fail``); the stage's own exceptions pass through
 unchanged. mlflow is imported only when tracking is on.
@@ -26,12 +31,16 @@ import hashlib
 import json
 import os
 import re
+import signal
+import socket
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
 CONFIG_TAG, KIND_TAG = "forcelang.config", "forcelang.kind"  # kind: pipeline | stage | nested
+HOST_TAG, PID_TAG = "forcelang.host", "forcelang.pid"  # the process that runs the run, to end it if it dies
 STORE_FILE, ARTIFACTS_DIR = "mlflow.db", "mlartifacts"
 # Fail fast against an unreachable server instead of MLflow's 7 retries and 120 s timeouts; a user's values win.
 HTTP_ENV_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "15"}
@@ -40,6 +49,30 @@ SQLITE_TIMEOUT_S = 30  # busy timeout of the default store, so a reader (the UI)
 
 class TrackingError(RuntimeError):
     """The tracking store failed and ``tracking.on_error`` is ``fail``."""
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived while a stage ran (a BaseException, like KeyboardInterrupt, so no ``except Exception`` eats it)."""
+
+
+def _owner() -> dict[str, str]:
+    return {HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """Turn SIGTERM into :class:`Terminated` while the stage runs (in the main thread, where signals arrive)."""
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main else None
+    try:
+        yield
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def repo_root(start: Path | None = None) -> Path:
@@ -137,33 +170,56 @@ class StageRun:
 @contextlib.contextmanager
 def stage_run(stage: str, params: Mapping[str, Any], *, keys: list[str] | None = None) -> Iterator[StageRun]:
     """Run ``stage`` (named ``DVC_STAGE`` when DVC runs it) as a child of its pipeline run (see Grouping), which is
-    RUNNING meanwhile, then FINISHED, or FAILED for good once a stage of it raised."""
+    RUNNING meanwhile, then FINISHED, KILLED or FAILED as the stage ended (FAILED for good once a stage of it did)."""
     config = dict(params.get("tracking") or {})  # params.yaml holds every key: no defaults here
     if set(config) != {"enabled", "experiment", "on_error"} or config["on_error"] not in ("warn", "fail"):
         raise ValueError(f"params.yaml tracking: expected enabled, experiment and on_error (warn|fail), got {config}")
     store, stage, stage_params = _Store(config), os.environ.get("DVC_STAGE") or stage, select_params(params, keys)
-    parent_id, was_failed = store.call(_open_parent, config["experiment"], params, stage) or (None, False)
+    parent_id, ended = store.call(_open_parent, config["experiment"], params, stage) or (None, None)
     run_id = store.call(_start_run, stage, {KIND_TAG: "stage", "dvc.stage": stage}, stage_params, parent_id)
-    with _ending(store, keep_failed=was_failed), _ending(store):
+    with _sigterm_raises(), _ending(store, keep=ended), _ending(store):
         yield StageRun(store, run_id, parent_id, stage)
     if store.error and config["on_error"] == "fail":
         raise TrackingError(f"{store.error}; the stage's outputs are written (tracking.on_error: fail)")
 
 
 @contextlib.contextmanager
-def _ending(store: _Store, *, keep_failed: bool = False) -> Iterator[None]:
-    """End the innermost active run: FINISHED, or FAILED if the body raised (the exception passes on unchanged)."""
+def _ending(store: _Store, *, keep: str | None = None) -> Iterator[None]:
+    """End the innermost active run: FINISHED, KILLED if SIGTERM or Ctrl-C stopped the body, FAILED if it raised
+    (the exception passes on unchanged); a ``keep`` status (a pipeline run that FAILED or was KILLED) stays."""
     status = "FAILED"
     try:
         yield
-        status = "FAILED" if keep_failed else "FINISHED"
+        status = keep or "FINISHED"
+    except (Terminated, KeyboardInterrupt):
+        status = keep or "KILLED"
+        raise
     finally:
         store.call(lambda mlflow: mlflow.end_run(status))
 
 
-def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage: str) -> tuple[str, bool]:
+def _end_orphans(mlflow: Any) -> None:
+    """Mark KILLED the RUNNING runs of this host whose process is gone (killed outright, never ended)."""
+    host, client = socket.gethostname(), mlflow.MlflowClient()
+    for run in mlflow.search_runs(filter_string=f"attributes.status = 'RUNNING' AND tags.`{HOST_TAG}` = '{host}'",
+                                  search_all_experiments=True, output_format="list"):
+        pid = int(run.data.tags.get(PID_TAG, "0"))
+        if pid != os.getpid() and not _alive(pid):
+            client.set_terminated(run.info.run_id, "KILLED")
+
+
+def _alive(pid: int) -> bool:
+    with contextlib.suppress(PermissionError):  # another user's process is alive too
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+    return pid > 0
+
+
+def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage: str) -> tuple[str, str | None]:
     """Make the pipeline run active: the newest with this configuration's key that holds no run of ``stage`` yet,
-    or a new one with all params and the ``data.*`` tags. Returns its id and whether it had FAILED."""
+    or a new one with all params and the ``data.*`` tags. Returns its id and its status if FAILED or KILLED."""
     from mlflow.tracking.context.registry import resolve_tags
     for name, value in HTTP_ENV_DEFAULTS.items():
         os.environ.setdefault(name, value)
@@ -173,6 +229,7 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage:
         db_folder = Path(uri.removeprefix("sqlite:///").split("?")[0]).parent
         mlflow.create_experiment(experiment, (db_folder / ARTIFACTS_DIR / re.sub(r"\W", "_", experiment)).as_uri())
     mlflow.set_experiment(experiment)
+    _end_orphans(mlflow)
     exp_name, raw_dir = os.environ.get("DVC_EXP_NAME"), (params.get("data") or {}).get("raw_dir")
     tags = {KIND_TAG: "pipeline", **({"dvc.exp_name": exp_name} if exp_name else {})}
     if raw_dir and Path(raw_dir).is_dir():
@@ -187,13 +244,16 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage:
                               order_by=["attributes.start_time DESC"], output_format="list")
     if runs and not mlflow.search_runs(filter_string=f"tags.mlflow.parentRunId = '{runs[0].info.run_id}' AND "
                                        f"tags.`dvc.stage` = '{stage}'", max_results=1, output_format="list"):
-        return mlflow.start_run(run_id=runs[0].info.run_id).info.run_id, runs[0].info.status == "FAILED"
-    run = mlflow.start_run(run_name=exp_name or f"pipeline {time.strftime('%Y-%m-%d %H:%M:%S')}", tags=tags)
+        run_id = mlflow.start_run(run_id=runs[0].info.run_id).info.run_id
+        mlflow.set_tags(_owner())  # this process runs the pipeline run now
+        return run_id, runs[0].info.status if runs[0].info.status in ("FAILED", "KILLED") else None
+    run = mlflow.start_run(run_name=exp_name or f"pipeline {time.strftime('%Y-%m-%d %H:%M:%S')}",
+                           tags={**tags, **_owner()})
     mlflow.log_params(flatten_params(params))
     return run.info.run_id, False
 
 
 def _start_run(mlflow: Any, name: str, tags: dict[str, str], params: Mapping[str, str], parent_id: str) -> str:
-    run_id = mlflow.start_run(run_name=name, nested=True, parent_run_id=parent_id, tags=tags).info.run_id
+    run_id = mlflow.start_run(run_name=name, nested=True, parent_run_id=parent_id, tags={**tags, **_owner()}).info.run_id
     mlflow.log_params(dict(params), run_id=run_id)
     return run_id

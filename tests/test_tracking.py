@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -295,6 +296,59 @@ def test_a_stage_that_raises_ends_failed_and_the_error_passes_through(local_stor
 
 def _log_from_worker(run) -> None:
     run.log_metrics({"from_worker": 1.0})
+
+
+SLEEPING_STAGE = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    import yaml
+    from forcelang.tracking import stage_run
+
+    with stage_run(sys.argv[1], yaml.safe_load(Path("params.yaml").read_text()), keys=["MODEL"]):
+        Path(f"started_{sys.argv[1]}").touch()
+        time.sleep(60)
+""")
+
+
+def start_sleeping_stage(root: Path, name: str, uri: str) -> subprocess.Popen:
+    """A stage process that opens its runs, says so with a file, and sleeps: for killing."""
+    (root / "sleeping.py").write_text(SLEEPING_STAGE)
+    proc = subprocess.Popen([sys.executable, "sleeping.py", name], cwd=root, env=stage_env(uri),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    for _ in range(600):
+        if (root / f"started_{name}").exists() or proc.poll() is not None:
+            break
+        import time
+
+        time.sleep(0.05)
+    assert (root / f"started_{name}").exists(), proc.stderr.read().decode() if proc.poll() is not None else "no start"
+    return proc
+
+
+def statuses(uri: str) -> dict[str, str]:
+    return {r.info.run_name: r.info.status for r in all_runs(uri) if r.data.tags.get(tracking.KIND_TAG) == "stage"} | {
+        "pipeline": next(r.info.status for r in of_kind(all_runs(uri), "pipeline"))}
+
+
+def test_sigterm_ends_the_stage_and_its_pipeline_run_killed(local_store, tmp_path):
+    proc = start_sleeping_stage(tmp_path, "evaluate", local_store)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) != 0
+    assert statuses(local_store) == {"evaluate": "KILLED", "pipeline": "KILLED"}
+
+
+def test_runs_of_a_process_killed_outright_are_marked_killed_by_the_next_stage(local_store, tmp_path):
+    proc = start_sleeping_stage(tmp_path, "train", local_store)
+    proc.kill()  # SIGKILL: no handler runs, the runs stay RUNNING
+    proc.wait(timeout=60)
+    assert statuses(local_store) == {"train": "RUNNING", "pipeline": "RUNNING"}
+    run_stage("report", write_project_params(tmp_path))  # the next stage, another process's runs
+    # the dead process's pipeline run is KILLED, and stays so when the next stage of its configuration joins it
+    assert statuses(local_store) == {"train": "KILLED", "report": "FINISHED", "pipeline": "KILLED"}
+
+
+def write_project_params(root: Path) -> dict:
+    return yaml.safe_load((root / "params.yaml").read_text())
 
 
 def test_only_the_stage_process_logs_forked_workers_are_silent(local_store):
