@@ -4,13 +4,23 @@ Where it sits: at the very start of the data flow, beside ``forcelang simulate``
 ``SRC -> validate -> data/raw/<id>/{trials,forces}.csv``; the next ``dvc repro`` reruns the pipeline from ``ingest``
 because ``data.raw_dir`` is one of its deps. SRC is a participant folder in the raw layout (SPEC §2) or a folder of
 the authors' per-trial pickles for one user (converted by :func:`forcelang.rawdata.import_pickles` into a scratch
-folder first). Every check runs before anything is written (the ingest validator, the id, duplicates of an
-existing participant's trials) and all findings are raised together as one :class:`RawDataError`; the copy is
-staged beside the raw folder and renamed into place, so the raw folder never holds a half-copied participant.
+folder first).
+
+One run at a time per raw folder (an exclusive ``flock`` on ``<raw>/.add-participant.lock``; a second run waits and
+then sees the first one's participant). Under the lock: staging folders a killed run left are removed, SRC is copied
+into a staging folder inside the raw folder (``<raw>/.staging-*``: same filesystem, so the final ``rename`` is atomic
+even when the raw folder is a mount point; ingest skips dot folders and ``.dvcignore`` hides them from DVC), and that
+copy, not SRC, is what is validated (the ingest validator, the id, duplicates of an existing participant's trials)
+and renamed to ``<raw>/<id>``. So the raw folder holds the participant complete or not at all, even after a
+``kill -9``, and what lands is exactly what was validated. All findings are raised together as one
+:class:`RawDataError`; a clean folder that only collides with the raw folder (id taken, trials already there) as a
+one-line :class:`ParticipantConflict`.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
 import re
@@ -18,8 +28,10 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Iterator
 
 from forcelang.rawdata import (
     FORCES, TRIALS, Problem, RawDataError, import_pickles, participant_folders, participant_trial_hashes,
@@ -29,6 +41,9 @@ from forcelang.rawdata import (
 PICKLE_SUFFIXES = (".pkl", ".pickle")
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 _NUMBERED = re.compile(r"p(\d+)")
+#: Inside the raw folder; dot names, so ingest (``participant_folders``) skips them and ``.dvcignore`` lists them.
+STAGING_PREFIX = ".staging-"
+LOCK_NAME = ".add-participant.lock"
 
 
 @dataclass(frozen=True)
@@ -48,31 +63,129 @@ def next_free_id(raw_dir: str | os.PathLike) -> str:
     return f"p{max(numbers, default=-1) + 1:02d}"
 
 
+class ParticipantConflict(RawDataError):
+    """The raw folder already holds this participant: its id is taken, or its trials are there under another id.
+
+    Raised only when the source itself is valid; its message is one line (the CLI prints it and exits 1)."""
+
+    def __init__(self, problems: list[Problem], raw_dir: Path) -> None:
+        super().__init__(problems)
+        self.line = "; ".join(str(p) for p in self.problems) + f"; nothing was copied to {raw_dir}"
+
+    def __str__(self) -> str:
+        return self.line
+
+
 def add_participant(
     src: str | os.PathLike, raw_dir: str | os.PathLike, *, participant_id: str | None = None
 ) -> Added:
-    """Validate ``src`` and copy it to ``raw_dir/<participant_id>`` (default: :func:`next_free_id`).
+    """Validate ``src`` and add it as ``raw_dir/<participant_id>`` (default: :func:`next_free_id`).
 
-    Raises :class:`RawDataError` listing every problem (invalid files, an id that exists or is not a plain folder
-    name, trials identical to an existing participant's); ``raw_dir`` is untouched then.
+    Waits for any other run on ``raw_dir``, removes staging folders a killed run left, copies ``src`` into a staging
+    folder inside ``raw_dir``, validates that copy and renames it into place. Raises :class:`ParticipantConflict`
+    (one line) when the only problems are an id that exists or trials identical to an existing participant's, else
+    :class:`RawDataError` listing every problem (invalid files, an id that is not a plain folder name, ...);
+    ``raw_dir`` holds no new participant then (it is created if missing).
     """
     src, raw_dir = Path(src), Path(raw_dir)
-    participant_id = participant_id or next_free_id(raw_dir)
-    with tempfile.TemporaryDirectory(prefix="forcelang-add-") as scratch:
-        folder, problems = _participant_folder(src, Path(scratch))
+    raw_dir.mkdir(parents=True, exist_ok=True)
+    with _exclusive(raw_dir / LOCK_NAME), tempfile.TemporaryDirectory(prefix="forcelang-add-") as scratch:
+        remove_stale_staging(raw_dir)
+        participant_id = participant_id or next_free_id(raw_dir)
         target = raw_dir / participant_id
-        problems += _id_problems(participant_id, target)
-        if folder is not None:
-            problems += _duplicate_problems(folder, raw_dir)
-        if problems:
-            raise RawDataError(problems, summary=f"problem(s) in {src}; nothing was copied to {raw_dir}")
-        table, _ = read_participant(folder)
-        _copy_atomically(folder, target)
+        folder, problems = _participant_folder(src, Path(scratch))
+        conflicts = _id_problems(participant_id, target)
+        staging = None
+        try:
+            if folder is not None:
+                name = participant_id if _ID.fullmatch(participant_id) else "new"
+                staging = raw_dir / f"{STAGING_PREFIX}{name}-{os.getpid()}"  # none is left: stale ones are gone
+                staging.mkdir()
+                _copy_into(folder, staging)
+                table, found = read_participant(staging)  # the copy is what is checked, and what lands
+                shown = str(src) if folder == src else f"{src} (converted from pickles)"
+                problems += [replace(p, file=p.file.replace(str(staging), shown, 1), participant=participant_id)
+                             for p in found]
+                conflicts += _duplicate_problems(staging, raw_dir, shown)
+            if problems:
+                raise RawDataError(problems + conflicts, summary=f"problem(s) in {src}; nothing was copied to "
+                                                                 f"{raw_dir}")
+            if conflicts:
+                raise ParticipantConflict(conflicts, raw_dir)
+            _rename(staging, target, raw_dir)
+        finally:
+            if staging is not None:
+                shutil.rmtree(staging, ignore_errors=True)
     return Added(participant=participant_id, folder=target, trials=len(table))
 
 
+def remove_stale_staging(raw_dir: Path) -> list[Path]:
+    """Remove the staging folders of runs that were killed (call it holding the lock: then none is in use)."""
+    stale = sorted(p for p in raw_dir.glob(f"{STAGING_PREFIX}*") if p.is_dir() and not p.is_symlink())
+    for folder in stale:
+        shutil.rmtree(folder)
+    return stale
+
+
+@contextmanager
+def _exclusive(lock: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock`` (waiting for the holder); the file is removed on release.
+
+    A waiter may wake on a file its holder just removed, so it locks again until the file it holds is the one at
+    ``lock`` (the same inode). The kernel drops the lock of a killed process; its file is then reused.
+    """
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                break
+        except FileNotFoundError:
+            pass
+        except BaseException:
+            os.close(fd)
+            raise
+        os.close(fd)
+    try:
+        yield
+    finally:
+        with suppress(FileNotFoundError):
+            os.unlink(lock)
+        os.close(fd)
+
+
+def _copy_into(folder: Path, staging: Path) -> None:
+    """Copy the CSV files of ``folder`` into ``staging``, flushed to disk (a crash after the rename keeps them)."""
+    for name in (TRIALS, FORCES):
+        if (folder / name).is_file():
+            shutil.copyfile(folder / name, staging / name)
+            _fsync(staging / name)
+
+
+def _rename(staging: Path, target: Path, raw_dir: Path) -> None:
+    """Move the validated copy into place in one step (both inside ``raw_dir``: one filesystem)."""
+    try:
+        os.rename(staging, target)
+    except OSError as err:
+        if err.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+            raise
+        raise ParticipantConflict([Problem(str(target), None, None, f"participant {target.name!r} appeared in "
+                                           f"{raw_dir} while it was being added (not by add-participant)")],
+                                  raw_dir) from None
+    _fsync(raw_dir)
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _participant_folder(src: Path, scratch: Path) -> tuple[Path | None, list[Problem]]:
-    """The raw-layout folder to add (``src`` itself, or its pickles converted under ``scratch``) and its problems."""
+    """The raw-layout folder to copy (``src`` itself, or its pickles converted under ``scratch``), or None and why
+    there is none."""
     if not src.is_dir():
         what = "not a folder" if src.exists() else "no such folder"
         return None, [Problem(str(src), None, None, f"{what}: expected a participant folder holding {TRIALS} and "
@@ -95,9 +208,10 @@ def _participant_folder(src: Path, scratch: Path) -> tuple[Path | None, list[Pro
             return None, [Problem(str(src), None, None, f"expected one participant folder holding {TRIALS} and "
                                                         f"{FORCES}, found subfolders {', '.join(subfolders[:5])}: "
                                                         "add one participant at a time")]
+        if not has_csv:  # nothing to copy: the folder's own problems (empty, missing files)
+            return None, read_participant(src)[1]
         folder = src
-    _, problems = read_participant(folder)
-    return folder, problems
+    return folder, []
 
 
 def _id_problems(participant_id: str, target: Path) -> list[Problem]:
@@ -110,36 +224,19 @@ def _id_problems(participant_id: str, target: Path) -> list[Problem]:
     return []
 
 
-def _duplicate_problems(folder: Path, raw_dir: Path) -> list[Problem]:
-    """One problem per existing participant sharing a trial (same labels and samples) with ``folder``."""
-    new = participant_trial_hashes(folder)
-    if not new or not raw_dir.is_dir() or not any(raw_dir.iterdir()):
+def _duplicate_problems(staged: Path, raw_dir: Path, shown: str) -> list[Problem]:
+    """One problem per existing participant sharing a trial (same labels and samples) with ``staged``."""
+    new = participant_trial_hashes(staged)
+    if not new:
         return []
     problems = []
     for existing in participant_folders(raw_dir):
-        shared = new & participant_trial_hashes(existing)
+        shared = new & participant_trial_hashes(existing) if existing != raw_dir else set()
         if shared:
-            problems.append(Problem(str(folder), None, None, f"duplicates participant {existing.name!r}: {len(shared)} "
-                                                             f"of its {len(new)} valid trials are identical to trials "
-                                                             f"in {existing}"))
+            problems.append(Problem(shown, None, None, f"duplicates participant {existing.name!r}: {len(shared)} of "
+                                                       f"its {len(new)} valid trials are identical to trials in "
+                                                       f"{existing}"))
     return problems
-
-
-def _copy_atomically(folder: Path, target: Path) -> None:
-    """Copy the two CSV files of ``folder`` to ``target`` through a staging folder beside the raw folder.
-
-    Staging outside the raw folder keeps DVC (and any concurrent ``ingest``) from ever seeing a partial participant.
-    """
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".add-{target.name}-", dir=target.parent.parent))
-    try:
-        staged = staging / target.name
-        staged.mkdir()
-        for name in (TRIALS, FORCES):
-            shutil.copy2(folder / name, staged / name)
-        os.rename(staged, target)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------------- what will rerun

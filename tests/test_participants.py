@@ -1,5 +1,8 @@
 """``forcelang add-participant``: a valid folder (or one user's pickles) is copied in; every kind of invalid one is
-refused with all its problems and leaves the raw folder byte-identical; afterwards ``dvc status`` reruns ingest."""
+refused with all its problems and leaves the raw folder byte-identical; what lands is the copy that was validated;
+concurrent runs are serialized (the second sees the first's participant); a run killed mid-copy leaves the raw folder
+without the participant and the next run removes its staging folder; afterwards ``dvc status`` reruns ingest, and a
+staging folder left inside the raw folder does not."""
 
 from __future__ import annotations
 
@@ -7,18 +10,22 @@ import hashlib
 import os
 import pickle
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from conftest import copy_project, repo_params
+from conftest import REPO, copy_project, repo_params
 from forcelang.cli import app
-from forcelang.participants import add_participant, next_free_id
-from forcelang.rawdata import RawDataError
+from forcelang import participants
+from forcelang.participants import ParticipantConflict, add_participant, next_free_id
+from forcelang.rawdata import RawDataError, participant_folders
 from forcelang.simulate import simulate_study
 
 BIN = Path(sys.executable).parent
@@ -49,7 +56,8 @@ def test_adds_a_valid_folder_under_the_next_free_id(raw, src):
     assert added.participant == "p02" and added.folder == raw / "p02" and added.trials == 84
     for name in ("trials.csv", "forces.csv"):
         assert (raw / "p02" / name).read_bytes() == (src / name).read_bytes()
-    assert sorted(p.name for p in raw.parent.iterdir()) == ["raw"]  # the staging folder is gone
+    assert sorted(p.name for p in raw.parent.iterdir()) == ["raw"]  # nothing beside the raw folder
+    assert sorted(p.name for p in raw.iterdir()) == ["p00", "p01", "p02"]  # no staging folder, no lock file left
     assert next_free_id(raw) == "p03"
 
 
@@ -113,6 +121,96 @@ def test_cli_reports_every_problem_together_and_exits_1(raw, src):
     assert tree_hash(raw) == before
 
 
+def test_validates_the_staged_copy_so_a_file_changed_during_the_copy_is_refused(raw, src, monkeypatch):
+    copy_into = participants._copy_into
+
+    def copy_then_change(folder: Path, staging: Path) -> None:  # the source changing while it is read
+        copy_into(folder, staging)
+        _edit(staging / "forces.csv", "procedure,trial,t,fx,fy,fz", "procedure,trial,t,fq,fy,fz")
+
+    monkeypatch.setattr(participants, "_copy_into", copy_then_change)
+    before = tree_hash(raw)
+    with pytest.raises(RawDataError) as err:
+        add_participant(src, raw, participant_id="p07")
+    assert f"{src / 'forces.csv'}, row 1, column fq: unexpected column 'fq'" in str(err.value)  # named as the source
+    assert tree_hash(raw) == before and sorted(p.name for p in raw.iterdir()) == ["p00", "p01"]
+
+
+def test_stages_inside_the_raw_folder_and_renames_on_its_filesystem(raw, src, monkeypatch):
+    # A tmpfs mount needs root, which the test suite does not assume: the rename staying inside the raw folder (one
+    # directory, one st_dev) is what makes it work on a mount point.
+    renames = []
+    rename = os.rename
+
+    def spy(old, new):
+        renames.append((Path(old), Path(new), os.stat(old).st_dev, sorted(os.listdir(old))))
+        rename(old, new)
+
+    monkeypatch.setattr(os, "rename", spy)
+    add_participant(src, raw, participant_id="p07")
+    [(old, new, device, files)] = renames
+    assert old.parent == raw and old.name.startswith(".staging-p07-") and new == raw / "p07"
+    assert device == os.stat(raw).st_dev and files == ["forces.csv", "trials.csv"]
+    assert participant_folders(raw) == [raw / "p00", raw / "p01", raw / "p07"]
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "FORCELANG_QUIET": "1"}
+    return subprocess.Popen([sys.executable, "-c", "from forcelang.cli import app; app()", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("ids, refusal", [
+    (("p07", "p08"), "duplicates participant '{winner}': 84 of its 84 valid trials are identical"),
+    (("p07", "p07"), "participant 'p07' exists in"),
+])
+def test_concurrent_runs_one_succeeds_the_other_is_refused_in_one_line(raw, src, tmp_path, ids, refusal):
+    runs = [_cli("add-participant", str(src), "--raw-dir", str(raw), "--id", i, cwd=tmp_path) for i in ids]
+    done = [(run.wait(timeout=120), *run.communicate()) for run in runs]
+    assert sorted(rc for rc, _, _ in done) == [0, 1], done
+    (_, won, _), = [d for d in done if d[0] == 0]
+    (_, _, lost), = [d for d in done if d[0] == 1]
+    winner = won.split()[2].rstrip(":")  # "added participant p07: 84 trials ..."
+    lines = lost.strip().splitlines()
+    assert len(lines) == 1 and refusal.format(winner=winner) in lines[0] and "nothing was copied" in lines[0], lost
+    assert sorted(p.name for p in raw.iterdir()) == ["p00", "p01", winner]
+    assert all((raw / winner / n).read_bytes() == (src / n).read_bytes() for n in ("trials.csv", "forces.csv"))
+
+
+def test_conflict_alone_is_one_line(raw, src):
+    with pytest.raises(ParticipantConflict) as err:
+        add_participant(raw / "p01", raw, participant_id="p01")
+    assert str(err.value).count("\n") == 0
+    assert "participant 'p01' exists" in str(err.value) and "duplicates participant 'p01'" in str(err.value)
+
+
+def _big_participant(src: Path, dest: Path, copies: int = 20) -> Path:
+    """``src``'s trials ``copies`` times over (renumbered): a valid folder that takes about a second to validate."""
+    dest.mkdir()
+    for name in ("trials.csv", "forces.csv"):
+        table = pd.read_csv(src / name, keep_default_na=False, dtype={"trial": np.int64})
+        pd.concat([table.assign(trial=table["trial"] + 1000 * k) for k in range(copies)]).to_csv(dest / name,
+                                                                                               index=False)
+    return dest
+
+
+def test_a_run_killed_mid_copy_leaves_no_participant_and_the_next_run_cleans_up(raw, src, tmp_path):
+    big = _big_participant(src, tmp_path / "big")
+    run = _cli("add-participant", str(big), "--raw-dir", str(raw), "--id", "p07", cwd=tmp_path)
+    deadline = time.monotonic() + 60
+    while not list(raw.glob(".staging-*")) and run.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    run.send_signal(signal.SIGKILL)  # while it copies or validates the staged copy
+    run.wait(timeout=30)
+    leftover = sorted(p.name for p in raw.iterdir())
+    assert run.returncode == -signal.SIGKILL, run.communicate()
+    assert leftover[:2] == [".add-participant.lock", ".staging-p07-" + str(run.pid)] and leftover[2:] == ["p00", "p01"]
+    assert participant_folders(raw) == [raw / "p00", raw / "p01"]  # ingest does not see the leftover
+    added = add_participant(src, raw)
+    assert added.participant == "p02"
+    assert sorted(p.name for p in raw.iterdir()) == ["p00", "p01", "p02"]  # the leftover and the lock are gone
+
+
 def _pickle_user(folder: Path, user: int, trials: int = 2) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     for number in range(trials):
@@ -149,6 +247,10 @@ def test_dvc_status_shows_ingest_changed_after_adding(tmp_path, src):
 
     dvc("repro", "ingest")
     assert "ingest" not in dvc("status", "ingest")
+    leftover = repo / "data" / "raw" / ".staging-p02-99999"  # what a killed add-participant leaves
+    shutil.copytree(src, leftover)
+    (repo / "data" / "raw" / ".add-participant.lock").touch()
+    assert "ingest" not in dvc("status", "ingest")  # .dvcignore: the dependency hash of data/raw is unchanged
     cwd = Path.cwd()
     os.chdir(repo)  # add-participant reads params.yaml and runs dvc status from the project root
     try:
@@ -157,6 +259,7 @@ def test_dvc_status_shows_ingest_changed_after_adding(tmp_path, src):
         os.chdir(cwd)
     assert result.exit_code == 0, result.output
     assert "added participant p02" in result.output
+    assert sorted(p.name for p in (repo / "data" / "raw").iterdir()) == ["p00", "p01", "p02"]  # leftover removed
     assert "  ingest: changed deps: data/raw (modified)" in result.output
     status = dvc("status", "ingest")
     assert "ingest:" in status and "changed deps" in status and "data/raw" in status
