@@ -8,10 +8,13 @@ values and refuses everything else, and what would be written is validated befor
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import io
 import pickle
 import shutil
 import tempfile
+import typing
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -43,8 +46,131 @@ _ALLOWED: frozenset[tuple[str, str]] = frozenset(
 )
 
 
-class _RestrictedUnpickler(pickle.Unpickler):
-    """Admits only numpy array reconstruction and plain builtins; nothing else is ever imported or called."""
+class _ArrayType:
+    """What ``numpy.ndarray`` unpickles to: the array type ``_reconstruct`` is handed, never a callable one
+    (``ndarray(shape)`` would allocate any shape the stream names)."""
+
+    def __call__(self, *args: object, **kwargs: object) -> object:
+        raise UnsafePickleError("refusing to call numpy.ndarray: arrays are rebuilt only through _reconstruct")
+
+
+_ARRAY_TYPE = _ArrayType()
+_OBJECT_FLAGS = 0x01 | 0x02 | 0x04  # NPY_ITEM_REFCOUNT/HASOBJECT, NPY_LIST_PICKLE, NPY_ITEM_IS_POINTER
+_COPIES = ("dict", "list", "tuple", "set", "frozenset", "str", "bytes", "bytearray")  # results sized by len()
+
+
+class _Budget:
+    """What one pickle may build, bounded by its own size: an array's bytes arrive in the stream, so no array may
+    declare more bytes than the file holds, and everything built by calls together at most twice that (a
+    protocol-2 array's bytes are built once as bytes, once as the array). Checked before numpy allocates."""
+
+    def __init__(self, size: int) -> None:
+        self.size, self.left = size, 2 * size
+
+    def array(self, shape: object, dtype: object, what: str) -> tuple[tuple[int, ...], np.dtype]:
+        """(shape, dtype) of an array about to be allocated, after charging its bytes."""
+        if not isinstance(shape, tuple):
+            shape = (shape,)
+        if not all(type(n) is int and n >= 0 for n in shape):
+            raise UnsafePickleError(f"{what}: expected a shape of non-negative integers, found {_short(shape)}")
+        dtype = self.dtype(dtype, what)
+        self.charge(int(np.prod(shape, dtype=object)) * dtype.itemsize, f"{what} of shape {shape} {dtype}")
+        return shape, dtype
+
+    def dtype(self, dtype: object, what: str) -> np.dtype:
+        if not isinstance(dtype, np.dtype):
+            dtype = _numpy_dtype(dtype, budget=self)
+        if dtype.hasobject or dtype.flags & _OBJECT_FLAGS:
+            raise UnsafePickleError(f"{what}: refusing the object dtype {dtype}: expected numbers or text")
+        self.charge(0, what, single=dtype.itemsize)
+        return dtype
+
+    def charge(self, nbytes: int, what: str, *, single: int | None = None) -> None:
+        single = nbytes if single is None else single
+        if single > self.size or nbytes > self.left:
+            raise UnsafePickleError(f"{what} would take {max(single, nbytes)} bytes, more than the "
+                                    f"{self.size}-byte pickle can hold")
+        self.left -= nbytes
+
+
+def _short(value: object, limit: int = 60) -> str:
+    """A bounded description of an untrusted value (its repr could be any size)."""
+    if isinstance(value, (str, bytes, int, float, bool, type(None))):
+        text = repr(value)
+    elif isinstance(value, tuple) and len(value) <= 8 and all(isinstance(v, (int, float)) for v in value):
+        text = repr(value)
+    else:
+        text = type(value).__name__
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _numpy_dtype(obj: object, align: object = False, copy: object = True, *, budget: _Budget) -> np.dtype:
+    """``numpy.dtype`` as pickles call it, always a copy: building one of numpy's shared dtypes would let the
+    stream's state change it for the whole process."""
+    if not isinstance(obj, (str, bytes)):
+        raise UnsafePickleError(f"numpy.dtype: expected a type code, found {_short(obj)}")
+    dtype = np.dtype(obj, align=bool(align), copy=True)
+    return budget.dtype(dtype, "numpy.dtype")
+
+
+def _guarded(name: str, real: object, budget: _Budget) -> object:
+    """The callable the stream gets for an allowed global: the real one, behind checks of its arguments and of
+    the size of what it would build."""
+    if name == "ndarray":
+        return _ARRAY_TYPE
+    if name == "dtype":
+        return lambda *args: _numpy_dtype(*args, budget=budget)
+    if name == "_reconstruct":
+        def reconstruct(subtype: object, shape: object, dtype: object) -> np.ndarray:
+            if subtype is not _ARRAY_TYPE:
+                raise UnsafePickleError(f"_reconstruct: expected numpy.ndarray, found {_short(subtype)}")
+            shape, dtype = budget.array(shape, dtype, "array")
+            return real(np.ndarray, shape, dtype)
+        return reconstruct
+    if name == "_frombuffer":
+        def frombuffer(buf: object, dtype: object, shape: object, *rest: object) -> np.ndarray:
+            shape, dtype = budget.array(shape, dtype, "array")
+            return real(buf, dtype, shape, *rest)
+        return frombuffer
+    if name == "scalar":
+        def scalar(dtype: object, *args: object) -> object:
+            return real(budget.dtype(dtype, "numpy scalar"), *args)
+        return scalar
+    if name == "encode":
+        def encode(text: object, encoding: object = "utf-8", *rest: object) -> bytes:
+            if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+                raise UnsafePickleError(f"_codecs.encode: expected (text, 'latin1'), found {_short(encoding)}")
+            budget.charge(len(text), "_codecs.encode")
+            return real(text, encoding, *rest)
+        return encode
+
+    def builtin(*args: object) -> object:
+        if name in ("bytes", "bytearray") and args and isinstance(args[0], int):
+            raise UnsafePickleError(f"refusing {name}({_short(args[0])}): a size, not data from the stream")
+        if name in ("str", "int", "float", "complex", "bool") and not all(
+                isinstance(a, (str, bytes, bytearray, int, float, complex)) for a in args):
+            raise UnsafePickleError(f"refusing {name}() of {', '.join(_short(a) for a in args)}")
+        result = real(*args)
+        budget.charge(len(result) if name in _COPIES else 0, f"builtins.{name}")
+        return result
+    return builtin
+
+
+class _RestrictedUnpickler(pickle._Unpickler):  # the Python implementation: its BUILD can be checked
+    """Admits only numpy array reconstruction and plain builtins, with the size of every array and of everything
+    built bounded by the pickle's own size; nothing else is ever imported or called.
+
+    Arrays are allocated at three places, each checked before: ``_reconstruct(ndarray, shape, dtype)``,
+    ``_frombuffer(bytes, dtype, shape, order)`` and ``ndarray.__setstate__((version, shape, dtype, fortran,
+    data))``, the BUILD opcode, which is why this is the Python unpickler: the C one calls ``__setstate__``
+    directly. BUILD is admitted only on arrays and dtypes, object dtypes never.
+    """
+
+    dispatch = dict(pickle._Unpickler.dispatch)
+
+    def __init__(self, file: typing.BinaryIO, size: int) -> None:
+        super().__init__(file)
+        self._budget = _Budget(size)
 
     def find_class(self, module: str, name: str) -> object:
         if (module, name) not in _ALLOWED:
@@ -54,17 +180,71 @@ class _RestrictedUnpickler(pickle.Unpickler):
             # numpy 2 still serves the numpy 1 names of older pickles (numpy.core.*), warning that code should move
             # to numpy._core; a pickle is data, not code that could move.
             warnings.simplefilter("ignore", DeprecationWarning)
-            return getattr(importlib.import_module(module), name)
+            real = getattr(importlib.import_module(module), name)
+        return _guarded(name, real, self._budget)
+
+    def load_build(self) -> None:
+        state, inst = self.stack[-1], self.stack[-2]
+        if isinstance(inst, np.ndarray):
+            if not isinstance(state, tuple) or len(state) not in (4, 5):
+                raise UnsafePickleError(f"array state: expected (version, shape, dtype, fortran, data), "
+                                        f"found {_short(state)}")
+            self._budget.array(state[-4], state[-3], "array")
+        elif not isinstance(inst, np.dtype):
+            raise UnsafePickleError(f"refusing to set the state of a {type(inst).__name__}")
+        super().load_build()
+        if isinstance(inst, np.dtype):
+            self._budget.dtype(inst, "numpy.dtype")
+
+    dispatch[pickle.BUILD[0]] = load_build
 
 
 def load_trial_pickle(path: str | Path) -> object:
-    """Unpickle one trial file with the restricted unpickler (never runs code from the file)."""
-    with open(path, "rb") as fh:
-        return _RestrictedUnpickler(fh).load()
+    """Unpickle one trial file with the restricted unpickler (never runs code from the file; builds nothing larger
+    than the file could hold)."""
+    data = Path(path).read_bytes()
+    return _RestrictedUnpickler(io.BytesIO(data), len(data)).load()
 
 
 _PICKLE_KEYS = ("user_id", "trial_number", "force", "adverb", "first_cartesian_direction",
                 "second_cartesian_direction")
+
+
+#: The largest user id or trial number: ids are small counters; a larger one is a damaged or foreign file.
+MAX_ID = 10**9
+
+
+def _id_problem(value: object, key: str) -> str | None:
+    """Why ``value`` is no user id / trial number (a non-negative integer below :data:`MAX_ID`), or None."""
+    integral = isinstance(value, (int, np.integer)) or (
+        isinstance(value, (float, np.floating)) and np.isfinite(value) and float(value).is_integer())
+    if isinstance(value, (bool, np.bool_)) or not integral or not 0 <= value < MAX_ID:
+        return f"expected {key} as a non-negative integer below {MAX_ID}, found {_short(value)}"
+    return None
+
+
+def _force_array(value: object) -> np.ndarray | str:
+    """The 4xN float64 force array of a pickle's ``force`` (an array, or 4 rows of numbers), or what is wrong
+    with it. The shape is checked before converting: rows sharing one object could make a huge array."""
+    expected = "expected force as a 4xN array (t, Fx, Fy, Fz)"
+    if isinstance(value, np.ndarray):
+        if value.ndim != 2 or value.shape[0] != 4:
+            return f"{expected}, found shape {value.shape}"
+        rows = [value]
+    elif isinstance(value, (list, tuple)) and len(value) == 4:
+        rows = list(value)
+        lengths = {len(r) if isinstance(r, (list, tuple)) or (isinstance(r, np.ndarray) and r.ndim == 1) else -1
+                   for r in rows}
+        if len(lengths) != 1 or -1 in lengths:
+            return f"{expected}, found 4 rows that are not numbers of one length"
+        if not all(isinstance(x, (int, float, np.number)) for r in rows if not isinstance(r, np.ndarray) for x in r):
+            return f"{expected}, found a row with something other than numbers"
+    else:
+        return f"{expected}, found {_short(value)}"
+    kinds = {r.dtype.kind for r in rows if isinstance(r, np.ndarray)}
+    if kinds - set("iuf"):
+        return f"{expected} of numbers, found an array of kind {''.join(sorted(kinds))!r}"
+    return np.asarray(value, dtype=np.float64)
 
 
 def _word(value: object) -> str:
@@ -81,15 +261,19 @@ def _trial_from_pickle(path: Path) -> tuple[dict, np.ndarray]:
     except Exception as err:  # untrusted bytes can fail in many ways; each is this file's problem
         raise fail(f"not a loadable trial pickle: {err}") from err
     if not isinstance(data, dict) or any(k not in data for k in _PICKLE_KEYS):
-        found = sorted(map(str, data)) if isinstance(data, dict) else type(data).__name__
+        found = sorted(map(_short, data))[:20] if isinstance(data, dict) else type(data).__name__
         raise fail(f"expected a dict with keys {', '.join(_PICKLE_KEYS)}, found {found}")
-    try:
-        user, number = int(data["user_id"]), int(data["trial_number"])
-        force = np.asarray(data["force"], dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise fail(f"expected integer user_id and trial_number and a numeric force array: {err}") from err
-    if force.ndim != 2 or force.shape[0] != 4:
-        raise fail(f"expected force as a 4xN array (t, Fx, Fy, Fz), found shape {force.shape}", "force")
+    for key in ("user_id", "trial_number"):
+        problem = _id_problem(data[key], key)
+        if problem:
+            raise fail(problem, key)
+    user, number = int(data["user_id"]), int(data["trial_number"])
+    force = _force_array(data["force"])
+    if isinstance(force, str):
+        raise fail(force, "force")
+    for key in ("adverb", "first_cartesian_direction", "second_cartesian_direction", "phrase"):
+        if not isinstance(data.get(key), (str, type(None))):
+            raise fail(f"expected {key} as text, found {_short(data[key])}", key)
     try:
         direction = compound_direction(_word(data["first_cartesian_direction"]),
                                        _word(data["second_cartesian_direction"]))
@@ -111,8 +295,12 @@ def import_pickles(src: str | Path, dest: str | Path) -> list[Path]:
     """Convert the authors' per-trial pickles under ``src`` (recursively) into ``dest/pNN/{trials,forces}.csv``.
 
     User ids 0-9 are participants p00-p09 in ``phrase_to_force``; ids >= 10 are ``force_to_phrase`` trials of
-    participant ``user_id - 10``. Everything is converted and validated in a staging folder first; existing
-    participant folders are never overwritten, and on any problem nothing is written. Returns the new folders.
+    participant ``user_id - 10``; both must be non-negative integers below :data:`MAX_ID` (an integral float
+    counts, a bool does not). Everything is converted and validated in a staging folder beside ``dest`` (in its
+    nearest existing parent, so the folders move in by rename) before ``dest`` is touched; existing participant
+    folders are never overwritten, and on any problem nothing is written: a ``dest`` that did not exist still does
+    not, one that did is unchanged. Each pickle may build arrays only as large as its own bytes could hold.
+    Returns the new folders.
     """
     src, dest = Path(src), Path(dest)
     files = sorted(p for p in src.rglob("*") if p.suffix in (".pkl", ".pickle") and p.is_file())
@@ -132,8 +320,10 @@ def import_pickles(src: str | Path, dest: str | Path) -> list[Path]:
                  for name in trials if (dest / name).exists()]
     if problems:
         raise RawDataError(problems, summary="problem(s) importing pickles; nothing was written")
-    dest.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".import-", dir=dest))
+    base = next(parent for parent in dest.absolute().parents if parent.is_dir())
+    staging = Path(tempfile.mkdtemp(prefix=".forcelang-import-", dir=base))  # beside DEST: renames stay atomic
+    made: list[Path] = []  # DEST and the folders above it this import creates, to remove if it fails
+    moved: list[Path] = []
     try:
         for name, items in sorted(trials.items()):
             _write_participant(staging / name, items)
@@ -145,8 +335,18 @@ def import_pickles(src: str | Path, dest: str | Path) -> list[Path]:
             ]
         if problems:
             raise RawDataError(problems, summary="problem(s) in the imported data; nothing was written")
+        made = [d for d in (dest.absolute(), *dest.absolute().parents) if not d.exists()][::-1]
+        dest.mkdir(parents=True, exist_ok=True)
         for name in sorted(trials):
             (staging / name).rename(dest / name)
+            moved.append(dest / name)
+    except BaseException:
+        for folder in moved:  # a failure while moving in: take back what was moved, leave DEST as it was
+            shutil.rmtree(folder, ignore_errors=True)
+        for folder in reversed(made):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return [dest / name for name in sorted(trials)]

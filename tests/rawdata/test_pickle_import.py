@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import io
+import tracemalloc
 import os
 import pickle
 import warnings
@@ -18,6 +19,7 @@ import pytest
 from typer.testing import CliRunner
 
 from forcelang.cli import app
+from forcelang.rawdata import pickle_import
 from forcelang.rawdata import RawDataError, import_pickles, load_raw, load_trial_pickle, validate_participant
 
 
@@ -102,7 +104,7 @@ def test_malicious_pickle_is_refused_without_running(tmp_path, release):
         import_pickles(release, dest)
     assert not marker.exists()
     assert f"{bad}: " in str(err.value) and "refusing to load" in str(err.value) and "system" in str(err.value)
-    assert not dest.exists() or not any(dest.iterdir())
+    assert not dest.exists()
     with pytest.raises(pickle.UnpicklingError):
         load_trial_pickle(bad)
     assert not marker.exists()
@@ -136,7 +138,8 @@ def test_other_classes_and_bad_contents_are_reported_per_file(tmp_path):
     [problem] = err.value.problems
     assert problem.column == "modifier" and "found 'gently'" in problem.message and problem.row == 2
     assert problem.file == str(tmp_path / "raw" / "p05" / "trials.csv") and str(src / "adverb.pkl") in str(problem)
-    assert list((tmp_path / "raw").iterdir()) == []
+    assert not (tmp_path / "raw").exists()  # a failed import leaves no DEST behind, and no staging folder
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["release"]
 
 
 def test_import_pickles_command(tmp_path, release):
@@ -169,3 +172,107 @@ def test_numpy_1_pickles_load_without_warnings(tmp_path):
             loaded = load_trial_pickle(tmp_path / name)
         np.testing.assert_array_equal(loaded, force)
         assert type(loaded) is np.ndarray
+
+
+class _Crafted(pickle.Pickler):
+    """Pickles ``_trial(...)`` with its force replaced by ``reduce`` -- any (callable, args[, state]) a hostile
+    file could hold, spelled the way numpy's own pickles spell them."""
+
+    def __init__(self, stream, reduce):
+        super().__init__(stream, protocol=4)
+        self.reduce = reduce
+
+    def reducer_override(self, obj):
+        return self.reduce if obj is _MARK else NotImplemented
+
+
+_MARK = object()
+_RECONSTRUCT = np._core.multiarray._reconstruct
+_FROMBUFFER = np._core.numeric._frombuffer
+_SHARED = [[0.5] * 1000] * 1000  # a million references to one list: a few kB pickled
+
+
+@pytest.mark.parametrize("reduce, refused", [
+    ((_RECONSTRUCT, (np.ndarray, (4, 3_000_000), b"d")), "more than the"),  # the issue's (4, 3e6) array
+    ((_RECONSTRUCT, (np.ndarray, (0,), b"b"), (1, (4, 3_000_000), np.dtype("f8"), False, b"\0" * 8)),
+     "more than the"),  # the state names a shape its bytes do not fill
+    ((_FROMBUFFER, (b"\0" * 32, np.dtype("f8"), (4, 3_000_000), "C")), "more than the"),
+    ((np.ndarray, ((4, 3_000_000),)), "refusing to call numpy.ndarray"),
+    ((bytes, (10**9,)), "refusing bytes(1000000000)"),
+    ((bytearray, (10**9,)), "refusing bytearray"),
+    ((_RECONSTRUCT, (np.ndarray, (4,), np.dtype("O"))), "object dtype"),
+    ((str, (_SHARED,)), "refusing str() of list"),  # its text would be gigabytes
+    ((list, (_SHARED,)), "4xN"),  # rows sharing one list: refused before numpy sees it
+])
+def test_pickles_build_nothing_larger_than_their_bytes(tmp_path, reduce, refused):
+    src = tmp_path / "release"
+    stream = io.BytesIO()
+    _Crafted(stream, reduce).dump(_trial(0, 0, "", "left", "") | {"force": _MARK})
+    bad = src / "bomb.pkl"
+    src.mkdir()
+    bad.write_bytes(stream.getvalue())
+    assert bad.stat().st_size < 20_000
+    dest = tmp_path / "raw"
+    tracemalloc.start()
+    try:
+        with pytest.raises(RawDataError) as err:
+            import_pickles(src, dest)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 5_000_000  # numpy reports its allocations to tracemalloc: nothing the size the file names
+    [problem] = err.value.problems
+    assert problem.file == str(bad) and refused in problem.message, problem.message
+    assert not dest.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["release"]
+
+
+def test_real_arrays_fit_their_pickles_at_every_protocol(tmp_path):
+    force = _force(50_000, 2.0)
+    for protocol in (2, 3, 4, 5):
+        path = _dump(tmp_path, f"p{protocol}.pkl", {"force": force}, protocol=protocol)
+        np.testing.assert_array_equal(load_trial_pickle(path)["force"], force)
+
+
+@pytest.mark.parametrize("key, value, found", [
+    ("trial_number", 2.9, "found 2.9"), ("trial_number", True, "found True"), ("trial_number", -1, "found -1"),
+    ("user_id", np.bool_(True), "found bool"), ("user_id", -3, "found -3"), ("user_id", 10**200, "found 1000"),
+    ("user_id", 10**9, "found 1000000000"), ("trial_number", "3", "found '3'"),
+    ("trial_number", float("nan"), "found nan"),
+])
+def test_user_ids_and_trial_numbers_must_be_small_non_negative_integers(tmp_path, release, key, value, found):
+    bad = _dump(release, "bad.pkl", _trial(2, 0, "", "left", "") | {key: value})
+    with pytest.raises(RawDataError) as err:
+        import_pickles(release, tmp_path / "raw")
+    [problem] = err.value.problems
+    assert (problem.file, problem.column) == (str(bad), key)
+    assert f"expected {key} as a non-negative integer below 1000000000, {found}" in problem.message
+    assert not (tmp_path / "raw").exists()
+
+
+def test_an_integral_float_trial_number_is_that_trial(tmp_path):
+    _dump(tmp_path / "release", "a.pkl", _trial(3, 0, "", "left", "") | {"trial_number": 2.0, "user_id": 3.0})
+    [folder] = import_pickles(tmp_path / "release", tmp_path / "raw")
+    assert folder.name == "p03"
+    assert pd.read_csv(folder / "trials.csv")["trial"].tolist() == [2]
+
+
+def test_staging_is_outside_dest_and_a_failed_import_leaves_dest_unchanged(tmp_path, release, monkeypatch):
+    dest = tmp_path / "raw"
+    dest.mkdir()
+    (dest / "README").write_text("mine\n")
+    staged, original = [], pickle_import.validate_participant
+
+    def validate(folder):
+        staged.append(Path(folder))
+        return original(folder) + [pickle_import.Problem(str(folder / "trials.csv"), 2, "phrase", "made up")]
+
+    monkeypatch.setattr(pickle_import, "validate_participant", validate)
+    with pytest.raises(RawDataError, match="made up"):
+        import_pickles(release, dest)
+    assert staged and all(dest not in folder.parents for folder in staged)
+    assert staged[0].parent.parent == tmp_path  # on DEST's filesystem: beside it
+    assert sorted(p.name for p in dest.iterdir()) == ["README"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw", "release"]
+    monkeypatch.setattr(pickle_import, "validate_participant", original)
+    assert import_pickles(release, dest) == [dest / "p00", dest / "p01"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw", "release"]
