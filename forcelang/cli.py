@@ -1,19 +1,81 @@
-"""The ``forcelang`` command: simulate, validate, import-pickles, add-participant, translate, describe."""
+"""The ``forcelang`` command: simulate, validate, import-pickles, add-participant, translate, describe.
+
+User errors (a bad file, a missing model, no project here) end as one line per problem on stderr, ``error: ...``
+saying what is wrong, where, and what to do, and exit code 1 (2 for usage errors, as click has it); only a bug
+prints a traceback, a plain one. The errors that count as the user's are :data:`USER_ERRORS`, handled once, by
+the command group, not by each command.
+"""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
+from typer.core import TyperGroup
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+
+class UserError(Exception):
+    """A problem with what the user asked for, not a bug; its message is one line: what, where, what to do."""
+
+    def __init__(self, message: str, *, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+#: (module, class) of the exceptions that are the user's errors. Looked up in ``sys.modules`` only: an exception
+#: of a module never imported cannot have been raised, and the commands import their libraries lazily.
+USER_ERRORS = (
+    ("forcelang.rawdata.loading", "RawDataError"),  # bad raw data, pickles, recordings: every problem listed
+    ("forcelang.rawdata.pickle_import", "UnsafePickleError"),
+    ("forcelang.sbert", "SbertModelNotFound"),
+    ("builtins", "FileNotFoundError"),  # ForceLanguage.load: no trained model, no norm_stats.csv
+    ("builtins", "NotADirectoryError"),
+    ("builtins", "IsADirectoryError"),
+    ("builtins", "FileExistsError"),
+    ("builtins", "PermissionError"),
+    (__name__, "UserError"),
+)
+
+
+def user_error_lines(err: BaseException) -> list[str] | None:
+    """The lines a user error is reported in (one per problem), or None for an exception that is a bug."""
+    types = tuple(getattr(sys.modules[module], name) for module, name in USER_ERRORS if module in sys.modules)
+    if not isinstance(err, types):
+        return None
+    problems = getattr(err, "problems", None)
+    if problems is not None:  # RawDataError: its first line says how many problems in what
+        head = str(err).splitlines()[0].rstrip(":")
+        if len(problems) == 1:
+            return [f"error: {problems[0]}" + ("; nothing was written" if "nothing was written" in head else "")]
+        return [str(p) for p in problems] + [f"error: {head}"]
+    return ["error: " + " ".join(str(err).split())]
+
+
+class _Commands(TyperGroup):
+    """Runs a command and turns a user error into its lines on stderr and exit code 1."""
+
+    def invoke(self, ctx):  # type: ignore[no-untyped-def]
+        try:
+            return super().invoke(ctx)
+        except Exception as err:
+            lines = user_error_lines(err)
+            if lines is None:
+                raise
+            for line in lines:
+                typer.echo(line, err=True)
+            ctx.exit(getattr(err, "exit_code", 1))
+
+
+app = typer.Typer(cls=_Commands, add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0],
+                  pretty_exceptions_enable=False)
 
 
 @app.command()
 def simulate(
     out: Path = typer.Argument(..., help="Folder to write participant folders into (created)."),
-    participants: int = typer.Option(10, "--participants", "-n", help="Number of simulated participants."),
+    participants: int = typer.Option(10, "--participants", "-n", min=1, help="Number of simulated participants."),
     seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives byte-identical files."),
 ) -> None:
     """Write a simulated study in the raw layout (SPEC §2)."""
@@ -84,7 +146,8 @@ def project_models_dir() -> Path:
 
     params = Path("params.yaml")
     if not params.is_file():
-        raise typer.BadParameter("no params.yaml here: run in the project root or pass --models-dir")
+        raise UserError(f"no params.yaml in {Path.cwd()}: run in the project root or pass --models-dir",
+                        exit_code=2)
     return Path(io.load_params(params)["paths"]["models"])
 
 
@@ -112,17 +175,19 @@ def describe(
     model: str = typer.Option("DAE_B", "--model", help="Trained model under --models-dir."),
     models_dir: Optional[Path] = typer.Option(None, "--models-dir", help=MODELS_DIR_HELP),
 ) -> None:
-    """Print the phrase a trained model gives each force recording; bad files get the validator's messages."""
+    """Print the phrase a trained model gives each force recording; bad files get the validator's messages, and a
+    recording too short or without force says so instead of a phrase (exit 1)."""
     from forcelang.rawdata import RawDataError
     from forcelang.translate import ForceLanguage
 
     fl = ForceLanguage.load(models_dir or project_models_dir(), model)
     failed = False
     for file in files:
-        try:
+        try:  # a bad file does not stop the others
             descriptions = fl.describe_csv(file)
         except RawDataError as err:
-            typer.echo(str(err), err=True)
+            for line in user_error_lines(err):
+                typer.echo(line, err=True)
             failed = True
             continue
         for description in descriptions:
@@ -155,12 +220,15 @@ def exp_args(
             return [f for key, v in value.items() for f in flags(f"{prefix}.{key}" if prefix else str(key), v)]
         text = yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
         if any(c.isspace() for c in text):
-            raise typer.BadParameter(f"{file}: {prefix} = {text!r} holds a space; set it with -S by hand")
+            raise UserError(f"{file}: {prefix} = {text!r} holds a space; set it with -S by hand")
         return ["-S", f"{prefix}={text}"]
 
-    values = yaml.safe_load(file.read_text(encoding="utf-8")) or {}
+    try:
+        values = yaml.safe_load(file.read_text(encoding="utf-8")) or {}
+    except yaml.YAMLError as err:
+        raise UserError(f"{file}: not valid YAML ({' '.join(str(err).split())}); fix the file") from err
     if not isinstance(values, dict):
-        raise typer.BadParameter(f"{file}: expected a mapping of params sections")
+        raise UserError(f"{file}: expected a mapping of params sections, e.g. `train: {{epochs: 10}}`")
     typer.echo(" ".join(flags("", values)))
 
 

@@ -1,0 +1,135 @@
+"""The ``forcelang`` command's error handling: a user error is one line per problem on stderr (what, where, what to
+do) and exit code 1, a usage error exit code 2, and only a bug a traceback, a plain one.
+
+Each command is driven with bad input through typer's CliRunner; describe of a bad CSV with a trained model is in
+``tests/test_translate.py``."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import REPO
+from forcelang.cli import app, user_error_lines
+
+
+def _run(*args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+def _one_line(result, code: int, *facts: str) -> str:
+    """The single stderr line of a failed command, after checking its exit code and the facts it names."""
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
+    [line] = result.stderr.splitlines()
+    for fact in facts:
+        assert fact in line, line
+    return line
+
+
+@pytest.fixture
+def project(tmp_path: Path) -> Path:
+    """A project folder with the repository's params.yaml and an empty models/."""
+    shutil.copy(REPO / "params.yaml", tmp_path / "params.yaml")
+    (tmp_path / "models").mkdir()
+    return tmp_path
+
+
+def test_import_pickles_of_a_bad_pickle_is_one_line(tmp_path):
+    src = tmp_path / "release"
+    src.mkdir()
+    (src / "0__0.pkl").write_bytes(pickle.dumps({"user_id": 0})[:9])
+    result = _run("import-pickles", str(src), str(tmp_path / "raw"))
+    line = _one_line(result, 1, f"error: {src / '0__0.pkl'}: not a loadable trial pickle", "nothing was written")
+    assert line.startswith("error: ")
+    assert not (tmp_path / "raw").exists()
+
+
+def test_import_pickles_of_a_folder_without_pickles_is_one_line(tmp_path):
+    result = _run("import-pickles", str(tmp_path / "nowhere"), str(tmp_path / "raw"))
+    _one_line(result, 1, str(tmp_path / "nowhere"), "no pickle files: expected *.pkl trial files")
+
+
+def test_several_problems_are_a_line_each_and_a_summary(tmp_path):
+    src = tmp_path / "release"
+    src.mkdir()
+    for name in ("a.pkl", "b.pkl"):
+        (src / name).write_bytes(b"junk")
+    result = _run("import-pickles", str(src), str(tmp_path / "raw"))
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    lines = result.stderr.splitlines()
+    assert len(lines) == 3
+    assert lines[0].startswith(f"{src / 'a.pkl'}: not a loadable") and lines[1].startswith(f"{src / 'b.pkl'}: ")
+    assert lines[2] == "error: 2 problem(s) importing pickles; nothing was written"
+
+
+@pytest.mark.parametrize("command", ["describe", "translate"])
+def test_an_unknown_model_is_one_line_naming_it_and_the_fix(project, tmp_path, command):
+    recording = tmp_path / "push.csv"
+    recording.write_text("t,fx,fy,fz\n0,1,0,0\n0.1,1,0,0\n", encoding="utf-8")
+    subject = str(recording) if command == "describe" else "move left"
+    result = _run(command, subject, "--model", "NOPE", "--models-dir", str(project / "models"))
+    _one_line(result, 1, str(project / "models" / "NOPE"), "no trained model", "dvc repro train_b@NOPE")
+
+
+@pytest.mark.parametrize("command", ["describe", "translate"])
+def test_no_params_yaml_here_is_a_one_line_usage_error(tmp_path, monkeypatch, command):
+    monkeypatch.chdir(tmp_path)
+    result = _run(command, "anything")
+    _one_line(result, 2, "no params.yaml in", str(tmp_path), "pass --models-dir")
+
+
+def test_validate_of_a_missing_folder_names_it(tmp_path):
+    result = _run("validate", str(tmp_path / "absent"))
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert f"{tmp_path / 'absent'}: no such folder" in result.stderr
+
+
+def test_simulate_needs_a_participant(tmp_path):
+    result = _run("simulate", str(tmp_path / "out"), "-n", "0")
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    text = " ".join(result.output.replace("│", " ").split())
+    assert "Usage: " in text and "Invalid value for '--participants' / '-n'" in text and "equal to 1" in text
+    assert not (tmp_path / "out").exists()
+
+
+def test_simulate_into_a_file_is_one_line(tmp_path):
+    (tmp_path / "out").write_text("a file\n")
+    result = _run("simulate", str(tmp_path / "out"), "-n", "1")
+    _one_line(result, 1, "error: ", str(tmp_path / "out"))
+
+
+@pytest.mark.parametrize("text, facts", [
+    ("train: [1, 2\n", ["not valid YAML", "fix the file"]),
+    ("- 1\n- 2\n", ["expected a mapping of params sections"]),
+    ("report: {title: two words}\n", ["report.title", "holds a space"]),
+])
+def test_exp_args_of_a_bad_file_is_one_line(tmp_path, text, facts):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text, encoding="utf-8")
+    _one_line(_run("exp-args", str(bad)), 1, str(bad), *facts)
+
+
+def test_a_bug_is_not_a_user_error():
+    assert user_error_lines(ZeroDivisionError("x")) is None
+    assert user_error_lines(FileNotFoundError("models/X: no trained model")) == ["error: models/X: no trained model"]
+
+
+def test_a_bug_prints_a_plain_traceback(tmp_path):
+    """Not Rich's framed one: a plain traceback ending in the exception, exit code 1."""
+    code = ("import forcelang.rawdata as r; r.validate_path = lambda path: 1 / 0; "
+            "from forcelang.cli import main; main(['validate', 'x'])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(REPO), "COLUMNS": "80"})
+    assert done.returncode == 1
+    assert done.stderr.startswith("Traceback (most recent call last):")
+    assert done.stderr.rstrip().endswith("ZeroDivisionError: division by zero")
+    assert "╭" not in done.stderr and "│" not in done.stderr
