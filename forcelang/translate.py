@@ -12,8 +12,14 @@ trained the model), i.e. a typical participant's strength. A recording to descri
 (its largest |F| for ``preprocess.normalize: max_abs``, its RMS for ``rms``, 1 for ``none``): one recording is
 treated as one participant, as the normalize stage treats each participant's trials. The empty phrase yields a zero
 profile: it means "no instruction", the paper's "minimal force output", and the training data need not hold it
-(neither the simulated nor the digitized data do); conversely a recording without any force describes as the empty
-phrase.
+(neither the simulated nor the digitized data do).
+
+What ``describe`` refuses rather than answer (the model would be handed an all-zero input and still name a
+phrase): a recording is *too short* with fewer than 2 samples in the window ``[t0, T)`` the pipeline keeps
+(``t0`` its first sample, ``T = preprocess.duration``; ``[t0, T]`` with ``preprocess.trim: inclusive``), and has
+*no force* when its largest ``|F|`` over the kept samples but the last (which the pipeline sets to rest) is at most
+:data:`NO_FORCE` newtons. Either is a problem naming the file and trial (:class:`RawDataError` from
+``describe_csv``, ``ValueError`` from ``describe``), never a phrase.
 
 Example::
 
@@ -47,6 +53,8 @@ if TYPE_CHECKING:
     from sentence_transformers import SentenceTransformer
 
 EMPTY: Phrase = ("", "")
+#: The largest |F| (N) of a recording that holds no force: a micronewton is far below any sensor's noise.
+NO_FORCE = 1e-6
 _AXES = SAMPLE_COLUMNS[1:]  # fx, fy, fz
 
 
@@ -204,15 +212,35 @@ class ForceLanguage:
     # ---- force -> phrase
     def describe(self, t: np.ndarray, forces: np.ndarray, *, scale: float | None = None) -> Phrase:
         """The phrase of one recording: ``t`` (n,) s, ``forces`` (n, 3) N; ``scale`` defaults to the recording's
-        own ``preprocess.normalize`` statistic. A recording without any force is the empty phrase."""
-        return self._describe([(np.asarray(t, dtype=float), np.asarray(forces, dtype=float))], scale=scale)[0]
+        own ``preprocess.normalize`` statistic. Raises ValueError for a recording too short or without force."""
+        t, forces = np.asarray(t, dtype=float), np.asarray(forces, dtype=float)
+        resample_trial(t, forces, duration=self.duration, steps=self.steps, trim=self.trim)  # its own checks
+        problem = self.recording_problem(t, forces)
+        if problem:
+            raise ValueError(problem)
+        return self._describe([(t, forces)], scale=scale)[0]
+
+    def recording_problem(self, t: np.ndarray, forces: np.ndarray) -> str | None:
+        """Why a recording (valid for :func:`resample_trial`) cannot be described -- too short, no force (the rule
+        in the module docstring) -- or None."""
+        t, forces = np.asarray(t, dtype=float), np.asarray(forces, dtype=float)
+        kept = int(np.searchsorted(t, self.duration, side="left" if self.trim == "strict" else "right"))
+        window = f"[{t[0]:g}, {self.duration:g}{')' if self.trim == 'strict' else ']'} s"
+        if kept < 2:
+            return (f"too short: {kept} sample(s) within {window}, expected at least 2; record a longer push "
+                    "(nothing to describe)")
+        peak = float(np.abs(forces[:kept - 1]).max())
+        if peak <= NO_FORCE:
+            return (f"no force: largest |F| {peak:g} N within {window} (at most {NO_FORCE:g} N); "
+                    "nothing to describe")
+        return None
 
     def describe_csv(self, path: str | os.PathLike) -> list[Description]:
         """Describe a CSV of ``t,fx,fy,fz`` (one recording) or a raw ``forces.csv`` (every trial in it, all scaled
         by the file's statistic, as the normalize stage scales one participant's trials).
 
-        The file is checked by the forces-table validator ingest uses; raises :class:`RawDataError` listing every
-        problem.
+        The file is checked by the forces-table validator ingest uses, and each recording for being too short or
+        without force; raises :class:`RawDataError` listing every problem.
         """
         path = Path(path)
         recordings = read_recordings(path)
@@ -220,9 +248,12 @@ class ForceLanguage:
         for procedure, trial, t, forces in recordings:
             try:
                 resample_trial(t, forces, duration=self.duration, steps=self.steps, trim=self.trim)
+                problem = self.recording_problem(t, forces)
             except ValueError as err:
+                problem = str(err)
+            if problem:
                 where = "" if trial is None else f"{procedure} trial {trial}: "
-                problems.append(Problem(str(path), None, None, f"{where}{err}", procedure=procedure, trial=trial))
+                problems.append(Problem(str(path), None, None, f"{where}{problem}", procedure=procedure, trial=trial))
         if problems:
             raise RawDataError(problems, summary=f"problem(s) in {path}")
         phrases = self._describe([(t, forces) for _, _, t, forces in recordings])
@@ -231,21 +262,14 @@ class ForceLanguage:
 
     def _describe(self, recordings: Sequence[tuple[np.ndarray, np.ndarray]], *,
                   scale: float | None = None) -> list[Phrase]:
-        """Phrases of (t, forces) recordings scaled together; all-zero recordings are the empty phrase (the
-        counterpart of translate's zero profile; max_abs scaling is undefined for them)."""
-        phrases = [EMPTY] * len(recordings)
-        moving = [i for i, (_, forces) in enumerate(recordings) if np.any(forces)]
-        if not moving:
-            return phrases
+        """Phrases of (t, forces) recordings scaled together; each already checked by :meth:`recording_problem`."""
         if scale is None and self.normalize == "dataset_max_abs":
             scale = self.reference_scale  # one scale for the whole data set: the training data's, not the recording's
         if scale is None:
-            scale = recording_scale([recordings[i][1] for i in moving], self.normalize)
-        inputs = np.stack([preprocess_recording(*recordings[i], scale=scale, duration=self.duration, steps=self.steps,
-                                                trim=self.trim) for i in moving])
-        for i, phrase in zip(moving, self.translator.force_to_phrase(inputs)):
-            phrases[i] = phrase
-        return phrases
+            scale = recording_scale([forces for _, forces in recordings], self.normalize)
+        inputs = np.stack([preprocess_recording(t, forces, scale=scale, duration=self.duration, steps=self.steps,
+                                                trim=self.trim) for t, forces in recordings])
+        return list(self.translator.force_to_phrase(inputs))
 
 
 def median_scale(norm_stats: str | os.PathLike) -> float:

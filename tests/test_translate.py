@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -74,9 +75,9 @@ def test_nonsense_text_gives_the_empty_phrase_and_zero_force(project, tmp_path):
     assert result.force.shape == (256, 3) and result.impulse.shape == (256, 3)
     assert not result.force.any() and not result.impulse.any()
     assert result.t[0] == 0.0 and result.t[-1] == 4.0
-    result.frame().to_csv(tmp_path / "still.csv", index=False)  # and back: no force is the empty phrase
-    [description] = ForceLanguage.load(project / "models", "DAE_B").describe_csv(tmp_path / "still.csv")
-    assert description.phrase == ("", "")
+    result.frame().to_csv(tmp_path / "still.csv", index=False)  # and back: no force, nothing to describe
+    with pytest.raises(RawDataError, match=re.escape("no force: largest |F| 0 N within")):
+        ForceLanguage.load(project / "models", "DAE_B").describe_csv(tmp_path / "still.csv")
 
 
 def test_translate_cli_writes_a_profile_in_newtons_and_a_plot(project, tmp_path):
@@ -191,3 +192,40 @@ def test_load_names_what_is_missing(project, tmp_path):
         ForceLanguage.load(bare, "DAE_B", params=project / "params.yaml")
     fl = ForceLanguage.load(bare, "DAE_B", params=project / "params.yaml", reference_scale=10.0)
     assert fl.reference_scale == 10.0
+
+
+@pytest.mark.parametrize("samples, refused", [
+    ("0.5,3,1,0\n", "too short: 1 sample(s) within [0.5, 4) s, expected at least 2"),
+    ("0,2,0,0\n4.5,2,0,0\n", "too short: 1 sample(s) within [0, 4) s"),  # the second is past T
+    ("0,0,0,0\n1,0,0,0\n2,0,0,0\n", "no force: largest |F| 0 N within [0, 4) s (at most 1e-06 N)"),
+    ("0,1e-7,0,-1e-7\n1,0,5e-7,0\n2,0,0,0\n", "no force: largest |F| 5e-07 N"),
+    ("0,0,0,0\n1,0,0,0\n2,9,9,9\n", "no force"),  # only the last sample pushes, and the end is set to rest
+])
+def test_describe_refuses_a_recording_too_short_or_without_force(project, tmp_path, samples, refused):
+    recording = tmp_path / "rec.csv"
+    recording.write_text("t,fx,fy,fz\n" + samples, encoding="utf-8")
+    fl = ForceLanguage.load(project / "models", "DAE_B")
+    with pytest.raises(RawDataError) as err:
+        fl.describe_csv(recording)
+    [problem] = err.value.problems
+    assert problem.file == str(recording) and problem.message.startswith(refused), problem.message
+    frame = pd.read_csv(recording)
+    with pytest.raises(ValueError, match=refused.split(":")[0]):
+        fl.describe(frame["t"], frame[["fx", "fy", "fz"]])
+    result = CliRunner().invoke(app, ["describe", str(recording), "--models-dir", str(project / "models")])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert result.stderr.splitlines() == [f"error: {recording}: {problem.message}"]
+    assert result.stdout == ""
+
+
+def test_describe_names_the_trial_of_a_raw_forces_csv_without_force(project, tmp_path):
+    forces = pd.read_csv(project / "data" / "raw" / "p00" / "forces.csv")
+    first = (forces["procedure"] == "phrase_to_force") & (forces["trial"] == forces["trial"].min())
+    forces.loc[first, ["fx", "fy", "fz"]] = 0.0
+    path = tmp_path / "forces.csv"
+    forces.to_csv(path, index=False)
+    trial = int(forces["trial"].min())
+    result = CliRunner().invoke(app, ["describe", str(path), "--models-dir", str(project / "models")])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert result.stderr.splitlines() == [f"error: {path}: phrase_to_force trial {trial}: no force: largest |F| 0 N "
+                                          "within [0, 4) s (at most 1e-06 N); nothing to describe"]
