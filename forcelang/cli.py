@@ -35,6 +35,8 @@ USER_ERRORS = (
     ("builtins", "IsADirectoryError"),
     ("builtins", "FileExistsError"),
     ("builtins", "PermissionError"),
+    ("forcelang.io", "InputError"),  # params.yaml, a model folder's config.json, norm_stats.csv
+    ("forcelang.sbert_fetch", "FetchError"),
     (__name__, "UserError"),
 )
 

@@ -78,10 +78,21 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
         return {k: data[k] for k in data.files}
 
 
+class InputError(ValueError):
+    """A file the user gave (params.yaml, a model folder, a table) that cannot be read as expected. Its message is
+    one line, naming the file and what to do; the CLI prints it without a traceback."""
+
+
 def load_params(path: str | os.PathLike = "params.yaml") -> dict[str, Any]:
     """The project's params (``params.yaml`` in the working directory, as DVC runs stages)."""
     with open(path, encoding="utf-8") as fh:
-        return yaml.safe_load(fh) or {}
+        try:
+            params = yaml.safe_load(fh) or {}
+        except yaml.YAMLError as err:
+            raise InputError(f"{path}: not valid YAML ({' '.join(str(err).split())}); fix the file") from None
+    if not isinstance(params, dict):
+        raise InputError(f"{path}: expected a mapping of params sections, got {type(params).__name__}")
+    return params
 
 
 def _json_default(obj: Any) -> Any:

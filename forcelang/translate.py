@@ -128,9 +128,10 @@ class ForceLanguage:
             stage = "train_s" if model in (params.get("models") or {}).get("sbert", {}) else "train_b"
             raise FileNotFoundError(f"{folder}: no trained model; run `dvc repro {stage}@{model}` first "
                                     f"(or pass --models-dir)")
+        translator = load_model(folder)
         if reference_scale is None:
             reference_scale = median_scale(root / params["paths"]["norm_stats"])
-        return cls(translator=load_model(folder), params=params, reference_scale=reference_scale)
+        return cls(translator=translator, params=params, reference_scale=reference_scale)
 
     # ---- settings
     @property
@@ -280,7 +281,7 @@ def median_scale(norm_stats: str | os.PathLike) -> float:
                                 "normalize` in the project that trained the model, or pass a reference scale")
     scales = pd.read_csv(norm_stats)["scale"].to_numpy(dtype=float)
     if scales.size == 0:
-        raise ValueError(f"{norm_stats}: no participant scales")
+        raise io.InputError(f"{norm_stats}: no participant scales; rerun `dvc repro normalize`")
     return float(np.median(scales))
 
 

@@ -14,9 +14,10 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 from typer.testing import CliRunner
 
-from conftest import REPO
+from conftest import REPO, repo_params
 from forcelang.cli import app, user_error_lines
 
 
@@ -133,3 +134,17 @@ def test_a_bug_prints_a_plain_traceback(tmp_path):
     assert done.stderr.startswith("Traceback (most recent call last):")
     assert done.stderr.rstrip().endswith("ZeroDivisionError: division by zero")
     assert "╭" not in done.stderr and "│" not in done.stderr
+
+
+def test_a_broken_params_file_or_model_config_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "params.yaml").write_text("paths: [unclosed\n")
+    result = CliRunner().invoke(app, ["translate", "move left"])
+    assert result.exit_code == 1 and "params.yaml: not valid YAML" in result.output
+    assert "Traceback" not in result.output and len(result.output.strip().splitlines()) == 1
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(repo_params()))
+    (tmp_path / "models" / "DAE_S").mkdir(parents=True)
+    (tmp_path / "models" / "DAE_S" / "config.json").write_text("{not json")
+    result = CliRunner().invoke(app, ["translate", "move left", "--model", "DAE_S"])
+    assert result.exit_code == 1 and "config.json: not a readable model config" in result.output
+    assert "Traceback" not in result.output

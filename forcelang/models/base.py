@@ -136,10 +136,13 @@ def read_config(path: str | os.PathLike) -> dict[str, Any]:
     file = Path(path) / CONFIG_FILE
     if not file.is_file():
         raise FileNotFoundError(f"{file}: no model config (expected a folder written by Translator.save)")
-    config = io.read_json(file)
+    try:
+        config = io.read_json(file)
+    except ValueError as err:  # json.JSONDecodeError, a bad encoding
+        raise io.InputError(f"{file}: not a readable model config ({err}); retrain the model (`dvc repro`)") from None
     if not isinstance(config, dict) or not {"name", "architecture", "params"} <= set(config):
-        raise ValueError(f"{file}: expected a JSON object with 'name', 'architecture' and 'params' keys "
-                         "(a model folder written before the architectures were named: rerun `dvc repro`)")
+        raise io.InputError(f"{file}: expected a JSON object with 'name', 'architecture' and 'params' keys "
+                            "(a model folder written before the architectures were named: rerun `dvc repro`)")
     return config
 
 
