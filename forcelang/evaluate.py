@@ -13,8 +13,23 @@ predicted impulses back to newton-seconds with each test trial's own participant
 - ``predictions.npz``: ``split`` (m,) str, ``row`` (m,) int64, ``impulse`` float32 (m, 3 * steps) predicted
   phrase->force impulse in N·s, in the order of ``trials.parquet``;
 - ``checkpoints/<split>.npz`` + ``<split>.json``: a finished split. The json (written last) holds the split's
-  :func:`split_key`; a rerun reuses a split only when its key matches, so an interrupted stage resumes and a
-  changed param or input refits. Checkpoints of splits that left the setting are removed.
+  :func:`split_key` and the sha256 of the npz bytes. A rerun reuses a split only when its key matches, so an
+  interrupted stage resumes and a changed param, input or line of code refits. Checkpoints of splits that left the
+  setting are removed.
+
+The key covers the split's rows, the model's declaration and params section, the binary vector, ``train.threads``
+/ ``train.precision``, the split seed, the content of every input file, and :func:`code_hash`: the source of the
+whole ``forcelang`` package (every ``*.py`` under it, sorted, relative path + bytes). The whole package rather than
+``dvc.yaml``'s list of deps or the modules an evaluation imports: it is simple, cannot miss a file (a lazy import,
+a new model module, a dep missing from ``dvc.yaml``), and does what a DVC user expects — code changed, recompute.
+The cost: an edit anywhere in the package (say ``report.py``) refits every split the next time the stage runs for
+another reason. ``stages/evaluate.py`` is not hashed: it only reads the splits, params and paths, all in the key.
+
+A checkpoint whose json matches the key is still checked before it is reused: its npz must hash to the stored
+sha256 (so a newer npz left by an interrupted run under an older json is never taken for it), load (no truncation,
+no CRC error), hold every array with one entry per test row, and list the split's test rows. One that fails is
+discarded with a one-line warning on stderr naming the file, and the split is refitted; :func:`write_outputs`
+therefore only reads checked checkpoints.
 
 Results never depend on the number of workers: every split runs with the same torch thread count
 (``train.threads``) and its own seed.
@@ -27,7 +42,9 @@ import hashlib
 import json
 import os
 import re
+import sys
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -71,18 +88,32 @@ def split_seed(base_seed: int, setting: str, split_index: int) -> int:
     return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 
 
+def code_hash(package: str | os.PathLike | None = None) -> str:
+    """sha256 of the source of the ``forcelang`` package (or the folder ``package``): every ``*.py`` below it
+    (``__pycache__`` ignored), in sorted order of the relative path, each as its path and its bytes."""
+    root = Path(package) if package is not None else Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*.py") if "__pycache__" not in p.parts):
+        relative = path.relative_to(root).as_posix().encode()
+        data = path.read_bytes()
+        for part in (relative, data):
+            digest.update(len(part).to_bytes(8, "little"))  # length-prefixed: no two file lists hash alike
+            digest.update(part)
+    return digest.hexdigest()
+
+
 def split_key(
     *, split: Mapping[str, Any], model: str, params: Mapping[str, Any], hashes: Mapping[str, str], seed: int,
-    binary: Mapping[str, Any] | None = None,
+    binary: Mapping[str, Any] | None = None, code: str | None = None,
 ) -> str:
     """Hash of everything a split's result depends on: rows, the model's declaration and params section, the binary
-    vector, threads/precision, input contents."""
+    vector, threads/precision, input contents and the package source (``code``, default :func:`code_hash`)."""
     declared = spec(params, model)
     payload = {
         "binary": binary, "train": split["train"], "test": split["test"], "model": model,
         "architecture": declared.architecture, "encoding": declared.encoding, "params": dict(params[model]),
         "threads": params["train"]["threads"], "precision": params["train"]["precision"],
-        "inputs": dict(sorted(hashes.items())), "seed": seed,
+        "inputs": dict(sorted(hashes.items())), "seed": seed, "code": code if code is not None else code_hash(),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -148,6 +179,7 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
                            true_phrases=true_phrases, table=data["words"])
     folder = Path(task["checkpoints"])
     stem = checkpoint_stem(split["name"])
+    (folder / f"{stem}.json").unlink(missing_ok=True)  # an old json never vouches for the new npz
     io.save_npz(
         folder / f"{stem}.npz",
         row=np.asarray(split["test"], dtype=np.int64),
@@ -159,18 +191,67 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     io.write_json(folder / f"{stem}.json", {
         "key": task["key"], "name": split["name"], "held_out": split["held_out"], "model": task["model"],
         "seed": task["seed"], "n_train": len(train), "n_test": len(test), "fit_seconds": round(fit_seconds, 3),
+        "npz_sha256": _file_sha256(folder / f"{stem}.npz"),
     })
     return {"name": split["name"], "fit_seconds": fit_seconds}
 
 
-def _reusable(folder: Path, stem: str, key: str) -> bool:
-    meta, arrays = folder / f"{stem}.json", folder / f"{stem}.npz"
-    if not (meta.exists() and arrays.exists()):
+CHECKPOINT_ARRAYS = ("row", "impulse", "pred_modifier", "pred_direction", *metrics.METRICS)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names its file."""
+
+
+def _file_sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def load_checkpoint(folder: Path, stem: str, test_rows: Sequence[int]) -> dict[str, np.ndarray]:
+    """The arrays of a split's checkpoint, checked against its json's ``npz_sha256`` and the split's test rows;
+    :class:`CheckpointError` naming the file otherwise."""
+    meta, path = folder / f"{stem}.json", folder / f"{stem}.npz"
+    try:
+        expected = io.read_json(meta).get("npz_sha256")
+    except (OSError, ValueError, AttributeError) as err:
+        raise CheckpointError(f"{meta}: unreadable ({type(err).__name__})") from None
+    try:
+        if _file_sha256(path) != expected:
+            raise CheckpointError(f"{path}: content does not match the sha256 in {meta.name}")
+        arrays = io.load_npz(path)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        if isinstance(err, CheckpointError):
+            raise
+        raise CheckpointError(f"{path}: unreadable ({type(err).__name__}: {err})") from None
+    missing = [a for a in CHECKPOINT_ARRAYS if a not in arrays]
+    if missing:
+        raise CheckpointError(f"{path}: missing arrays {missing}")
+    rows = np.asarray(test_rows, dtype=np.int64)
+    lengths = {a: len(arrays[a]) for a in CHECKPOINT_ARRAYS}
+    if set(lengths.values()) != {len(rows)} or not np.array_equal(arrays["row"], rows):
+        raise CheckpointError(f"{path}: holds {lengths['row']} rows, not the split's {len(rows)} test rows")
+    return arrays
+
+
+def _reusable(folder: Path, stem: str, key: str, test_rows: Sequence[int]) -> bool:
+    """True when the split's checkpoint has ``key`` and passes :func:`load_checkpoint`; a missing json or another
+    key (an interrupted split, a change) is silently refitted, a damaged checkpoint with a warning on stderr."""
+    meta = folder / f"{stem}.json"
+    if not meta.exists():
         return False
     try:
-        return io.read_json(meta).get("key") == key
+        info = io.read_json(meta)
+        if not isinstance(info, dict) or info.get("key") != key:
+            return False
     except (OSError, ValueError):
+        pass  # load_checkpoint names it
+    try:
+        load_checkpoint(folder, stem, test_rows)
+    except CheckpointError as err:
+        print(" ".join(f"warning: discarding checkpoint {err}; refitting split {stem}".split()), file=sys.stderr)
         return False
+    return True
 
 
 def resolve_workers(workers: int | str, n_tasks: int) -> int:
@@ -229,6 +310,7 @@ def evaluate_setting(
         binary = BinaryVector.from_params(params, phrases).config
     threads = int(params["train"]["threads"])
     hashes = inputs.hashes()
+    code = code_hash()
     stems = [checkpoint_stem(s["name"]) for s in splits]
     if len(set(stems)) != len(stems):
         raise ValueError(f"splits: setting {setting!r} has duplicate split names")
@@ -237,8 +319,8 @@ def evaluate_setting(
     tasks = []
     for i, (split, stem) in enumerate(zip(splits, stems)):
         seed = split_seed(params[model].get("seed", 0), setting, i)  # SVM_KNN has no seed: it draws nothing
-        key = split_key(split=split, model=model, params=params, hashes=hashes, seed=seed, binary=binary)
-        if _reusable(folder, stem, key):
+        key = split_key(split=split, model=model, params=params, hashes=hashes, seed=seed, binary=binary, code=code)
+        if _reusable(folder, stem, key, split["test"]):
             summary.reused.append(split["name"])
             continue
         summary.fitted.append(split["name"])
@@ -260,7 +342,7 @@ def write_outputs(
     index = pd.read_parquet(index_path).set_index("row")
     trials, impulses = [], []
     for split in splits:
-        arrays = io.load_npz(out_dir / CHECKPOINTS / f"{checkpoint_stem(split['name'])}.npz")
+        arrays = load_checkpoint(out_dir / CHECKPOINTS, checkpoint_stem(split["name"]), split["test"])
         rows = arrays["row"]
         info = index.loc[rows]
         trials.append(pd.DataFrame({

@@ -1,9 +1,11 @@
-"""Evaluation: outputs of a tiny run, N·s scoring, checkpoint reuse/invalidation, worker-count independence."""
+"""Evaluation: outputs of a tiny run, N·s scoring, checkpoint reuse/invalidation (code included), damaged
+checkpoints, worker-count independence."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -11,9 +13,10 @@ import pytest
 
 from conftest import repo_params
 from forcelang import io, metrics, vocab
-from forcelang.evaluate import Inputs, evaluate_setting, split_seed
+from forcelang.evaluate import Inputs, code_hash, evaluate_setting, split_key, split_seed
 from forcelang.phrases import PhraseTable, metric_words
 from forcelang.splits import make_splits
+
 
 @pytest.fixture
 def data(tmp_path) -> tuple[Inputs, pd.DataFrame]:
@@ -107,6 +110,54 @@ def test_checkpoints_reused_and_invalidated(data, tmp_path):
     index2 = index.assign(scale=index["scale"] * 2)
     io.write_parquet(inputs.index, index2)
     assert run(inputs, index2, out, seeds=1, params=with_svm_c(8.0)).fitted == ["seed00"]
+
+
+def test_code_hash_covers_every_source_file_of_the_package(tmp_path):
+    package = tmp_path / "pkg"
+    (package / "models" / "__pycache__").mkdir(parents=True)
+    (package / "metrics.py").write_text("def fpacc(a, b):\n    return a - b\n")
+    (package / "models" / "dmlp.py").write_text("X = 1\n")
+    first = code_hash(package)
+    (package / "models" / "__pycache__" / "stale.py").write_text("X = 2\n")  # __pycache__ is skipped
+    (package / "notes.txt").write_text("not code")
+    assert code_hash(package) == first
+    (package / "metrics.py").write_text("def fpacc(a, b):\n    return a - b + 1000.0\n")
+    edited = code_hash(package)
+    (package / "models" / "gru.py").write_text("")
+    assert len({first, edited, code_hash(package)}) == 3
+    assert code_hash() == code_hash(Path(metrics.__file__).parent)  # the default: the installed forcelang
+    split = {"train": [0, 1], "test": [2]}
+    keys = {split_key(split=split, model="SVM_KNN", params=PARAMS, hashes={}, seed=0, code=c) for c in (first, edited)}
+    assert len(keys) == 2
+
+
+def test_damaged_checkpoints_are_discarded_with_a_warning_and_refitted(data, tmp_path, capfd):
+    inputs, index = data
+    out = tmp_path / "eval"
+    run(inputs, index, out, seeds=5)
+    clean = pd.read_parquet(out / "splits.parquet")
+    clean_trials = pd.read_parquet(out / "trials.parquet")
+    folder = out / "checkpoints"
+    capfd.readouterr()
+    truncated = (folder / "seed00.npz").read_bytes()
+    (folder / "seed00.npz").write_bytes(truncated[: len(truncated) // 2])
+    corrupt = bytearray((folder / "seed01.npz").read_bytes())
+    corrupt[len(corrupt) // 2] ^= 0xFF  # same size, one byte flipped
+    (folder / "seed01.npz").write_bytes(bytes(corrupt))
+    (folder / "seed02.json").write_text('{"key": ')  # unreadable json
+    # a valid npz of another split under seed03's json (an interrupted refit of seed03 could leave one)
+    (folder / "seed03.npz").write_bytes((folder / "seed04.npz").read_bytes())
+    untouched = (folder / "seed04.json").stat().st_mtime_ns
+    again = run(inputs, index, out, seeds=5)
+    assert again.fitted == ["seed00", "seed01", "seed02", "seed03"] and again.reused == ["seed04"]
+    warnings = [line for line in capfd.readouterr().err.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 4
+    for line, name in zip(warnings, ["seed00.npz", "seed01.npz", "seed02.json", "seed03.npz"]):
+        assert str(folder / name) in line and f"refitting split {name[:6]}" in line
+    assert (folder / "seed04.json").stat().st_mtime_ns == untouched
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "splits.parquet"), clean)
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "trials.parquet"), clean_trials)
+    assert run(inputs, index, out, seeds=5).reused == [f"seed0{i}" for i in range(5)]
 
 
 def test_results_do_not_depend_on_workers(data, tmp_path):
