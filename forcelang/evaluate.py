@@ -46,6 +46,7 @@ import sys
 import time
 import zipfile
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -217,12 +218,14 @@ def load_checkpoint(folder: Path, stem: str, test_rows: Sequence[int]) -> dict[s
     except (OSError, ValueError, AttributeError) as err:
         raise CheckpointError(f"{meta}: unreadable ({type(err).__name__})") from None
     try:
-        if _file_sha256(path) != expected:
-            raise CheckpointError(f"{path}: content does not match the sha256 in {meta.name}")
-        arrays = io.load_npz(path)
+        content = path.read_bytes()
+    except OSError as err:
+        raise CheckpointError(f"{path}: unreadable ({type(err).__name__})") from None
+    if hashlib.sha256(content).hexdigest() != expected:
+        raise CheckpointError(f"{path}: content does not match the sha256 in {meta.name}")
+    try:
+        arrays = io.load_npz(BytesIO(content))
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        if isinstance(err, CheckpointError):
-            raise
         raise CheckpointError(f"{path}: unreadable ({type(err).__name__}: {err})") from None
     missing = [a for a in CHECKPOINT_ARRAYS if a not in arrays]
     if missing:

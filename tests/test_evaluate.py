@@ -3,6 +3,7 @@ checkpoints, worker-count independence."""
 
 from __future__ import annotations
 
+import hashlib
 import subprocess
 import sys
 from pathlib import Path
@@ -134,7 +135,7 @@ def test_code_hash_covers_every_source_file_of_the_package(tmp_path):
 def test_damaged_checkpoints_are_discarded_with_a_warning_and_refitted(data, tmp_path, capfd):
     inputs, index = data
     out = tmp_path / "eval"
-    run(inputs, index, out, seeds=5)
+    run(inputs, index, out, seeds=6)
     clean = pd.read_parquet(out / "splits.parquet")
     clean_trials = pd.read_parquet(out / "trials.parquet")
     folder = out / "checkpoints"
@@ -146,18 +147,25 @@ def test_damaged_checkpoints_are_discarded_with_a_warning_and_refitted(data, tmp
     (folder / "seed01.npz").write_bytes(bytes(corrupt))
     (folder / "seed02.json").write_text('{"key": ')  # unreadable json
     # a valid npz of another split under seed03's json (an interrupted refit of seed03 could leave one)
-    (folder / "seed03.npz").write_bytes((folder / "seed04.npz").read_bytes())
-    untouched = (folder / "seed04.json").stat().st_mtime_ns
-    again = run(inputs, index, out, seeds=5)
-    assert again.fitted == ["seed00", "seed01", "seed02", "seed03"] and again.reused == ["seed04"]
+    (folder / "seed03.npz").write_bytes((folder / "seed05.npz").read_bytes())
+    # a consistent npz and json (sha256 included) that lack a test row
+    short = {k: v[:-1] for k, v in io.load_npz(folder / "seed04.npz").items()}
+    io.save_npz(folder / "seed04.npz", **short)
+    meta = io.read_json(folder / "seed04.json")
+    io.write_json(folder / "seed04.json", {**meta, "npz_sha256": hashlib.sha256(
+        (folder / "seed04.npz").read_bytes()).hexdigest()})
+    untouched = (folder / "seed05.json").stat().st_mtime_ns
+    again = run(inputs, index, out, seeds=6)
+    assert again.fitted == ["seed00", "seed01", "seed02", "seed03", "seed04"] and again.reused == ["seed05"]
     warnings = [line for line in capfd.readouterr().err.splitlines() if line.startswith("warning:")]
-    assert len(warnings) == 4
-    for line, name in zip(warnings, ["seed00.npz", "seed01.npz", "seed02.json", "seed03.npz"]):
+    assert len(warnings) == 5
+    for line, name in zip(warnings, ["seed00.npz", "seed01.npz", "seed02.json", "seed03.npz", "seed04.npz"]):
         assert str(folder / name) in line and f"refitting split {name[:6]}" in line
-    assert (folder / "seed04.json").stat().st_mtime_ns == untouched
+    assert "holds 7 rows, not the split's 8" in warnings[-1]
+    assert (folder / "seed05.json").stat().st_mtime_ns == untouched
     pd.testing.assert_frame_equal(pd.read_parquet(out / "splits.parquet"), clean)
     pd.testing.assert_frame_equal(pd.read_parquet(out / "trials.parquet"), clean_trials)
-    assert run(inputs, index, out, seeds=5).reused == [f"seed0{i}" for i in range(5)]
+    assert run(inputs, index, out, seeds=6).reused == [f"seed0{i}" for i in range(6)]
 
 
 def test_results_do_not_depend_on_workers(data, tmp_path):
