@@ -1,6 +1,7 @@
 # raw -> ingest -> normalize -> resample -> embed -> splits -> evaluate@(setting, model) -> report
 #                                                    \-> train@model -> models/ -> roundtrip -> report, translate / describe
-# Each stage lists exactly the code, data and params it reads, so DVC reruns only what a change touches. Every path
+# Each stage lists exactly the code, data and params it reads, so DVC reruns only what a change touches (all but
+# forcelang/tracking.py, which every stage imports and which changes no output: editing it reruns nothing). Every path
 # comes from params.yaml's `paths` (the stages read the same keys), every model from its `models`: the `_b` and `_s`
 # matrices are the binary and SBERT models, which differ in one input (the SBERT phrase table).
 stages:
@@ -9,6 +10,7 @@ stages:
     deps:
       - ${data.raw_dir}
       - stages/ingest.py
+      - forcelang/io.py
       - forcelang/rawdata
       - forcelang/schemas.py
       - forcelang/vocab.py
@@ -25,6 +27,8 @@ stages:
     deps:
       - ${paths.trials}
       - stages/normalize.py
+      - forcelang/io.py
+      - forcelang/vocab.py
       - forcelang/preprocess.py
     params:
       - data.procedures
@@ -40,6 +44,8 @@ stages:
       - ${paths.normalized}
       - ${paths.norm_stats}
       - stages/resample.py
+      - forcelang/io.py
+      - forcelang/vocab.py
       - forcelang/preprocess.py
     params:
       - preprocess.duration
@@ -54,6 +60,7 @@ stages:
     deps:
       - ${paths.index}
       - stages/embed.py
+      - forcelang/io.py
       - forcelang/phrases.py
       - forcelang/sbert.py
       - forcelang/vocab.py
@@ -68,6 +75,7 @@ stages:
     cmd: python -m stages.embed_words
     deps:
       - stages/embed_words.py
+      - forcelang/io.py
       - forcelang/sbert.py
       - forcelang/phrases.py
       - forcelang/vocab.py
@@ -84,6 +92,7 @@ stages:
     deps:
       - ${paths.index}
       - stages/splits.py
+      - forcelang/io.py
       - forcelang/splits.py
       - forcelang/vocab.py
     params:
@@ -104,6 +113,9 @@ stages:
       - ${paths.splits}/${item.setting}.json
       - ${paths.word_embeddings}
       - stages/evaluate.py
+      - forcelang/io.py
+      - forcelang/progress.py
+      - forcelang/sbert.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
       - forcelang/models
@@ -132,6 +144,9 @@ stages:
       - ${paths.word_embeddings}
       - ${paths.phrase_embeddings}
       - stages/evaluate.py
+      - forcelang/io.py
+      - forcelang/progress.py
+      - forcelang/sbert.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
       - forcelang/models
@@ -155,6 +170,10 @@ stages:
       - ${paths.profiles}
       - ${paths.index}
       - stages/train.py
+      - forcelang/io.py
+      - forcelang/progress.py
+      - forcelang/sbert.py
+      - forcelang/vocab.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/preprocess.py
@@ -176,6 +195,10 @@ stages:
       - ${paths.index}
       - ${paths.phrase_embeddings}
       - stages/train.py
+      - forcelang/io.py
+      - forcelang/progress.py
+      - forcelang/sbert.py
+      - forcelang/vocab.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/preprocess.py
@@ -193,6 +216,8 @@ stages:
     deps:
       - ${paths.models}
       - stages/roundtrip.py
+      - forcelang/io.py
+      - forcelang/sbert.py
       - forcelang/roundtrip.py
       - forcelang/models
       - forcelang/phrases.py
@@ -213,6 +238,12 @@ stages:
       - ${paths.phrase_embeddings}
       - ${paths.word_embeddings}
       - stages/report.py
+      - forcelang/io.py
+      - forcelang/models/__init__.py
+      - forcelang/models/base.py
+      - forcelang/phrases.py
+      - forcelang/sbert.py
+      - forcelang/splits.py
       - forcelang/report.py
       - forcelang/roundtrip.py
       - forcelang/faithful.py

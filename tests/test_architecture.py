@@ -60,3 +60,46 @@ def test_every_stage_script_is_in_the_data_flow():
     assert len(stages) == 10
     missing = [s for s in stages if not re.search(rf"\b{s}(\b|_\{{b,s\}})", diagram)]
     assert missing == [], f"stages missing from the data-flow diagram: {missing}"
+
+
+def module_file(module: str) -> str:
+    path = module.replace(".", "/")
+    return f"{path}/__init__.py" if (REPO / path).is_dir() else f"{path}.py"
+
+
+def import_closure(start: str, *, exempt: set[str]) -> set[str]:
+    """Every forcelang module ``start`` reaches through its imports (function-level ones included), not going
+    through the ``exempt`` ones."""
+    seen, todo = set(), [start]
+    while todo:
+        module = todo.pop()
+        if module not in seen and module not in exempt:
+            seen.add(module)
+            todo.extend(imports(module) if module.startswith("forcelang") else stage_imports(module))
+    return seen
+
+
+def stage_imports(module: str) -> set[str]:
+    known, found = package_modules(), set()
+    for node in ast.walk(ast.parse((REPO / module_file(module)).read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("forcelang"):
+            found |= {n for n in [node.module] + [f"{node.module}.{a.name}" for a in node.names] if n in known}
+    return found
+
+
+def test_every_stage_depends_on_all_the_library_code_it_runs():
+    """DVC reruns a stage when a dep changes: a module a stage imports but does not list would leave its outputs
+    stale. Exempt: forcelang/tracking.py (it logs, it changes no output) and the package's __init__ (its version)."""
+    import yaml
+
+    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    missing = {}
+    for name, stage in stages.items():
+        script = re.search(r"-m (stages\.\w+)", stage["cmd"]).group(1)
+        deps = [d for d in stage["deps"] if isinstance(d, str) and d.startswith("forcelang")]
+        reached = import_closure(script, exempt={"forcelang.tracking", "forcelang"})
+        needed = {module_file(m) for m in reached if m.startswith("forcelang")}
+        uncovered = sorted(f for f in needed if not any(f == d or f.startswith(d.rstrip("/") + "/") for d in deps))
+        if uncovered:
+            missing[name] = uncovered
+    assert missing == {}, f"dvc.yaml deps lack modules the stage imports: {missing}"

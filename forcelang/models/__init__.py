@@ -127,9 +127,12 @@ def load_model(path: str | os.PathLike) -> Translator:
 
 def save_model(model: Translator, path: str | os.PathLike) -> Path:
     """Save ``model`` into folder ``path`` atomically: written to a temporary sibling folder, then renamed into
-    place, so a crash leaves either the previous model or the new one, never a mix."""
+    place, so a crash leaves either the previous model or the new one, never a mix. Temporary siblings a killed
+    save left behind (``.<name>.*``) are removed first."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for leftover in path.parent.glob(f".{path.name}.*"):
+        shutil.rmtree(leftover, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     old = path.parent / f"{tmp.name}.old"
     try:

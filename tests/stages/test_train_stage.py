@@ -52,7 +52,9 @@ def test_train_writes_a_loadable_model_folder(workdir: Path, name: str) -> None:
         assert (folder / "phrase_table.npz").is_file() == name.endswith("_S")
     model = load_model(folder)
     assert model.phrase_to_force([("slightly", "up")]).shape == (1, 768)
-    # a rerun replaces the folder atomically and leaves no temporary folder behind
+    # a rerun replaces the folder atomically, removes what a save killed halfway left, and leaves nothing else
+    (workdir / "models" / f".{name}.killed-save").mkdir()
+    (workdir / "models" / f".{name}.killed-save" / "weights.safetensors").write_bytes(b"half")
     train_stage.main(name)
     assert sorted(p.name for p in (workdir / "models").iterdir()) == [name]
 
