@@ -15,6 +15,8 @@ stages:
     params:
       - data.raw_dir
       - data.on_invalid
+      - data.max_force_newtons
+      - preprocess.duration
     outs:
       - ${paths.trials}
       - ${paths.ingest_issues}:

@@ -7,6 +7,8 @@ data:
   raw_dir: data/raw              # one folder per participant (SPEC §2); point this at your lab's data
   procedures: [phrase_to_force]  # which procedures feed the models (phrase_to_force, force_to_phrase)
   on_invalid: fail               # fail: report every problem and stop | skip: drop invalid trials, log them
+  max_force_newtons: 1000.0      # a sample with |fx|, |fy| or |fz| above this is implausible (another unit?): an
+                                 # error under on_invalid: fail, the trial dropped and listed under skip (digitized: <= 90 N)
 
 preprocess:
   normalize: none                # none (authors' code) | max_abs, rms (per participant) | dataset_max_abs (one scale)

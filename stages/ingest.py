@@ -23,7 +23,8 @@ def main() -> None:
     trials, issues_file = paths["trials"], paths["ingest_issues"]
     with stage_run("ingest", params, keys=["data"]) as run:
         try:
-            table, issues = load_raw(data["raw_dir"], on_invalid=data.get("on_invalid", "fail"))
+            table, issues = load_raw(data["raw_dir"], on_invalid=data.get("on_invalid", "fail"),
+                                     duration=params["preprocess"]["duration"], max_force=data["max_force_newtons"])
         except RawDataError as err:
             io.write_csv(issues_file, issues_frame(err.problems))
             run.log_artifact(issues_file)

@@ -19,6 +19,7 @@ import io
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -26,8 +27,9 @@ import pandera.pandas as pa
 import pyarrow as pa_arrow
 import pyarrow.compute as pc
 
+from forcelang.io import load_params
 from forcelang.schemas import FORCES_COLUMNS, SAMPLE_COLUMNS, SCHEMAS, TRIALS_COLUMNS, VOCABULARY
-from forcelang.vocab import compound_direction
+from forcelang.vocab import FORCE_AXES, compound_direction
 
 TRIALS, FORCES = "trials.csv", "forces.csv"
 _MORE_ROWS_SHOWN = 5
@@ -78,16 +80,83 @@ FORCES_LAYOUTS: dict[str, _Layout] = {
 TableData = str | bytes | pd.DataFrame
 
 
+# ---------------------------------------------------------------------------------------------- plausibility
+
+#: A trial whose samples span more than this many T, or whose median time step is over _MS_STEP seconds, reads as
+#: a clock in milliseconds (SPEC §2 asks for seconds; the digitized trials last 0.2-6.8 s with steps of 0.3-11 ms).
+_MS_SPAN_FACTOR = 10.0
+_MS_STEP = 1.0
+#: A trial whose largest |F| over the three axes is under this many newtons recorded no force: it has no
+#: participant scale (preprocess.normalize max_abs / rms divide by it).
+_NO_FORCE = 1e-6
+_SHIPPED_PARAMS = Path(__file__).resolve().parents[2] / "params.yaml"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a plausible recording stays within beyond its cells: every trial starts before ``duration`` (T,
+    ``preprocess.duration``, seconds) and every |fx|, |fy|, |fz| is at most ``max_force`` (``data.max_force_newtons``)."""
+
+    duration: float
+    max_force: float
+
+    @classmethod
+    def from_params(cls, params: Mapping) -> Limits:
+        return cls(float(params["preprocess"]["duration"]), float(params["data"]["max_force_newtons"]))
+
+
+def limits(duration: float | None = None, max_force: float | None = None) -> Limits:
+    """The limits tables are validated against: those given; each one not given from the project's params
+    (``params.yaml`` of the working directory, where DVC and the CLI run, when it declares both keys; else the
+    ``params.yaml`` shipped beside the package)."""
+    if duration is None or max_force is None:
+        for path in (Path("params.yaml"), _SHIPPED_PARAMS):
+            try:
+                project = Limits.from_params(load_params(path))
+                break
+            except (OSError, KeyError, TypeError, ValueError):
+                continue
+        else:
+            raise ValueError("no preprocess.duration / data.max_force_newtons in params.yaml: pass duration= and "
+                             "max_force=")
+        duration = project.duration if duration is None else duration
+        max_force = project.max_force if max_force is None else max_force
+    return Limits(float(duration), float(max_force))
+
+
 # ---------------------------------------------------------------------------------------------- reading one table
+
+#: forces.csv is read and checked this many bytes (whole lines) at a time, so memory stays a small multiple of the
+#: file's typed rows however large it is.
+_CHUNK_BYTES = 2 << 20
 
 
 @dataclass
 class _Text:
-    """The well-formed records of one table: string cells and the line each record starts on."""
+    """The well-formed records of one table or one piece of it: string cells (indexed by record number in the
+    table), the line each record starts on, and the records with the wrong number of fields as (line, fields)."""
 
     cells: pd.DataFrame
     lines: np.ndarray
     trials: pd.Series  # each record's trial id when it reads as an integer, else <NA>: ties problems to trials
+    header: list[str]
+    bad: list[tuple[int, list[str]]]
+
+    @property
+    def offset(self) -> int:
+        return int(self.cells.index[0]) if len(self.cells) else 0
+
+
+class _Unreadable(Exception):
+    """The table cannot be read as CSV; ``problems`` say why (and are its only problems)."""
+
+    def __init__(self, problems: list[Problem]) -> None:
+        super().__init__()
+        self.problems = problems
+
+
+class _WholeText(Exception):
+    """The table needs reading in one piece (quotes, stray carriage returns, a blank start)."""
 
 
 def _found(value: object) -> str:
@@ -107,19 +176,31 @@ def _suggest(column: str, value: str) -> str:
     return f"; did you mean {close[0]!r}?" if close else ""
 
 
-def _decode(data: bytes, file: str) -> tuple[str | None, Problem | None]:
-    """The text of ``data``, or the problem that stops it being read as CSV (binary, not UTF-8)."""
+def _decode(data: bytes, file: str, lines_before: int = 0, first: bool = True) -> str:
+    """The text of ``data`` (a piece of a file after ``lines_before`` line breaks); raises :class:`_Unreadable`
+    when it cannot be read as CSV (binary, not UTF-8)."""
     if b"\0" in data:
-        kind = "a zip/Excel file" if data.startswith(b"PK\x03\x04") else "binary data"
-        line = data[: data.index(b"\0")].count(b"\n") + 1
-        return None, Problem(file, line, None, f"not a CSV text file: expected comma-separated text, found {kind} "
-                                               "(NUL byte); export the sheet as CSV")
+        kind = "a zip/Excel file" if first and data.startswith(b"PK\x03\x04") else "binary data"
+        line = lines_before + data[: data.index(b"\0")].count(b"\n") + 1
+        raise _Unreadable([Problem(file, line, None, f"not a CSV text file: expected comma-separated text, found "
+                                                     f"{kind} (NUL byte); export the sheet as CSV")])
     try:
-        return data.decode("utf-8-sig"), None
+        return data.decode("utf-8-sig" if first else "utf-8")
     except UnicodeDecodeError as err:
-        line = data[: err.start].count(b"\n") + 1
-        return None, Problem(file, line, None, f"not a UTF-8 text file: expected CSV text, found byte "
-                                               f"0x{data[err.start]:02x} that is not UTF-8")
+        line = lines_before + data[: err.start].count(b"\n") + 1
+        raise _Unreadable([Problem(file, line, None, f"not a UTF-8 text file: expected CSV text, found byte "
+                                                     f"0x{data[err.start]:02x} that is not UTF-8")]) from None
+
+
+def _delimiter_problem(file: str, header: list[str]) -> Problem | None:
+    """A header read as one field that another delimiter would split: the file uses ``;``, tab or ``|``."""
+    if len(header) != 1:
+        return None
+    for delimiter, name in ((";", "';'"), ("\t", "tab"), ("|", "'|'")):
+        if delimiter in header[0]:
+            return Problem(file, 1, None, f"{Path(file).name} uses {name} as delimiter; expected ',' (columns "
+                                          f"{header[0].replace(delimiter, ',')}): save it as comma-separated CSV")
+    return None
 
 
 def _header_problems(file: str, header: list[str], expected: tuple[str, ...]) -> list[Problem]:
@@ -144,30 +225,27 @@ def _header_problems(file: str, header: list[str], expected: tuple[str, ...]) ->
     return problems
 
 
-def _records(text: str, header: list[str]) -> tuple[pd.DataFrame, np.ndarray, list[tuple[int, list[str]]]]:
-    """The data records of ``text`` with as many fields as ``header``: (string cells, line each starts on), and
-    the others as (line, fields). Blank lines are skipped.
-
-    Files without quotes or stray carriage returns (the common, large case) are split by line and counted without
-    a Python loop; others go through the csv module, which knows about quoted commas and line breaks.
-    """
+def _split_records(lines: list[str], header: list[str], first_line: int) -> tuple[pd.DataFrame, np.ndarray, list]:
+    """Unquoted ``lines`` (the first on line ``first_line``) split into records with as many fields as ``header``
+    (string cells, line of each) and the others as (line, fields); blank lines are skipped. No Python loop over
+    the lines: pyarrow counts the fields, pandas splits them."""
     n = len(header)
-    unix = text.replace("\r\n", "\n")
-    if '"' not in unix and "\r" not in unix:
-        lines = unix.split("\n")[1:]
-        if lines and lines[-1] == "":
-            lines.pop()
-        array = pa_arrow.array(lines, type=pa_arrow.string())
-        fields = pc.count_substring(array, ",").to_numpy(zero_copy_only=False) + 1
-        fields[pc.utf8_length(array).to_numpy(zero_copy_only=False) == 0] = 0
-        numbers = np.arange(2, len(lines) + 2)
-        good = fields == n
-        kept = np.asarray(lines, dtype=object)[good]
-        cells = (pd.read_csv(io.StringIO("\n".join(kept)), header=None, names=header, dtype=str,
-                             keep_default_na=False, quoting=csv.QUOTE_NONE) if len(kept)
-                 else pd.DataFrame(columns=header, dtype=str))
-        bad = [(int(numbers[i]), lines[i].split(",")) for i in np.flatnonzero(~good & (fields > 0))]
-        return cells, numbers[good], bad
+    array = pa_arrow.array(lines, type=pa_arrow.string())
+    fields = pc.count_substring(array, ",").to_numpy(zero_copy_only=False) + 1
+    fields[pc.utf8_length(array).to_numpy(zero_copy_only=False) == 0] = 0
+    del array
+    numbers = np.arange(first_line, first_line + len(lines))
+    good = fields == n
+    kept = np.asarray(lines, dtype=object)[good]
+    cells = (pd.read_csv(io.StringIO("\n".join(kept)), header=None, names=header, dtype=str,
+                         keep_default_na=False, quoting=csv.QUOTE_NONE) if len(kept)
+             else pd.DataFrame(columns=header, dtype=str))
+    bad = [(int(numbers[i]), lines[i].split(",")) for i in np.flatnonzero(~good & (fields > 0))]
+    return cells, numbers[good], bad
+
+
+def _csv_records(text: str, header: list[str]) -> tuple[pd.DataFrame, np.ndarray, list]:
+    """The records of a whole ``text`` through the csv module, which knows quoted commas and line breaks."""
     reader = csv.reader(io.StringIO(text, newline=""))
     next(reader)
     rows, numbers, start = [], [], reader.line_num + 1
@@ -175,58 +253,109 @@ def _records(text: str, header: list[str]) -> tuple[pd.DataFrame, np.ndarray, li
         rows.append(row)
         numbers.append(start)
         start = reader.line_num + 1
-    good = np.array([len(r) == n for r in rows], dtype=bool)
+    good = np.array([len(r) == len(header) for r in rows], dtype=bool)
     cells = pd.DataFrame([r for r, ok in zip(rows, good) if ok], columns=header, dtype=str)
     bad = [(numbers[i], rows[i]) for i in np.flatnonzero(~good) if rows[i]]
     return cells, np.array(numbers, dtype=int)[good], bad
 
 
-def _frame_text(frame: pd.DataFrame, file: str, layout: _Layout, problems: list[Problem]) -> _Text | None:
+def _pieces(data: str | bytes | Path, size: int | None) -> Iterator[str | bytes]:
+    """``data`` (text, bytes, or a file read as bytes) in pieces of about ``size`` that end at a line break (the
+    last at the end); all of it in one piece when ``size`` is None. At least one piece, maybe empty."""
+    if isinstance(data, Path):
+        with open(data, "rb") as fh:
+            rest = b""
+            while block := fh.read(size or -1):
+                block, rest = rest + block, b""
+                cut = block.rfind(b"\n") + 1 if size else len(block)
+                if cut:
+                    yield block[:cut]
+                rest = block[cut:]
+            yield rest
+        return
+    newline = b"\n" if isinstance(data, bytes) else "\n"
+    start = 0
+    while size and len(data) - start > size:
+        cut = data.find(newline, start + size)
+        if cut < 0:
+            break
+        yield data[start:cut + 1]
+        start = cut + 1
+    yield data[start:]
+
+
+def _text_pieces(data: str | bytes | Path, file: str, layout: _Layout, size: int | None) -> Iterator[_Text]:
+    """The records of ``data`` piece by piece; raises :class:`_Unreadable` for a file that cannot be read as this
+    table, :class:`_WholeText` when it must be read in one piece (``size=None``)."""
+    lines_before, records, header = 0, 0, None
+    for k, piece in enumerate(_pieces(data, size)):
+        if header is not None and not piece:
+            continue
+        text = piece if isinstance(piece, str) else _decode(piece, file, lines_before, first=k == 0)
+        if k == 0:
+            text = text.removeprefix("\ufeff")
+            if not text.strip():
+                if size is not None and len(piece) >= size:
+                    raise _WholeText
+                raise _Unreadable([Problem(file, None, None, f"empty file: expected a header line "
+                                                             f"{','.join(layout.columns)} and data rows")])
+            try:
+                header = next(csv.reader(io.StringIO(text, newline="")))
+            except csv.Error as err:
+                raise _Unreadable([Problem(file, None, None, f"not a readable CSV file: {err}")]) from None
+            problems = _header_problems(file, header, layout.columns)
+            if problems:
+                delimiter = _delimiter_problem(file, header)
+                raise _Unreadable([delimiter] if delimiter else problems)
+        unix = text.replace("\r\n", "\n")
+        if '"' in unix or "\r" in unix:
+            if size is not None:
+                raise _WholeText
+            try:
+                cells, numbers, bad = _csv_records(text, header)
+            except csv.Error as err:
+                raise _Unreadable([Problem(file, None, None, f"not a readable CSV file: {err}")]) from None
+        else:
+            lines = unix.split("\n")
+            if lines[-1] == "":
+                lines.pop()
+            cells, numbers, bad = _split_records(lines[1:] if k == 0 else lines, header, lines_before + 1 + (k == 0))
+        del text, unix
+        lines_before += piece.count(b"\n" if isinstance(piece, bytes) else "\n")
+        cells = cells[list(layout.columns)].set_axis(pd.RangeIndex(records, records + len(cells)))
+        records += len(cells)
+        yield _Text(cells=cells, lines=numbers, trials=_trial_ids(cells), header=header, bad=bad)
+
+
+def _frame_text(frame: pd.DataFrame, file: str, layout: _Layout) -> _Text:
     """An in-memory table read as the CSV it would be written as: its cells as text, row i on line i + 2."""
     header = [str(c) for c in frame.columns]
     header_problems = _header_problems(file, header, layout.columns)
     if header_problems:
-        problems += header_problems
-        return None
+        raise _Unreadable(header_problems)
     cells = frame.set_axis(header, axis=1)[list(layout.columns)].reset_index(drop=True)
     cells = cells.astype(object).where(cells.notna(), "").astype(str)
-    return _Text(cells=cells, lines=np.arange(2, len(cells) + 2), trials=_trial_ids(cells))
+    return _Text(cells=cells, lines=np.arange(2, len(cells) + 2), trials=_trial_ids(cells), header=header, bad=[])
 
 
-def _read_text(data: TableData, file: str, layout: _Layout, problems: list[Problem]) -> _Text | None:
-    """Records of ``data`` with the expected number of fields; every other finding is appended to ``problems``."""
-    if isinstance(data, pd.DataFrame):
-        return _frame_text(data, file, layout, problems)
-    text, problem = _decode(data, file) if isinstance(data, bytes) else (data.removeprefix("\ufeff"), None)
-    if text is not None and not text.strip():
-        problem = Problem(file, None, None, f"empty file: expected a header line {','.join(layout.columns)} and "
-                                            "data rows")
-    if problem is not None:
-        problems.append(problem)
-        return None
-    try:
-        header = next(csv.reader(io.StringIO(text, newline="")))
-        header_problems = _header_problems(file, header, layout.columns)
-        if header_problems:
-            problems += header_problems
-            return None
-        cells, lines, bad = _records(text, header)
-    except csv.Error as err:
-        problems.append(Problem(file, None, None, f"not a readable CSV file: {err}"))
-        return None
-    for line, fields in bad:
+def _field_problems(file: str, layout: _Layout, text: _Text) -> list[Problem]:
+    """One problem per record with the wrong number of fields."""
+    problems = []
+    for line, fields in text.bad:
         unclosed = any("\n" in f or "\r" in f for f in fields)
-        key = dict(zip(header, fields)) if layout.keyed else {}
+        key = dict(zip(text.header, fields)) if layout.keyed else {}
         problems.append(Problem(
-            file, line, None, f"expected {len(header)} comma-separated fields ({','.join(header)}), "
+            file, line, None, f"expected {len(text.header)} comma-separated fields ({','.join(text.header)}), "
                               f"found {len(fields)}" + ("; a quote (\") opened on this row is never closed, so "
                                                         "the lines after it were read as one field" if unclosed
                                                         else ""),
             procedure=key.get("procedure") or None,
             trial=_as_trial(key["trial"]) if "trial" in key else None,
         ))
-    cells = cells[list(layout.columns)].reset_index(drop=True)
-    return _Text(cells=cells, lines=lines, trials=_trial_ids(cells))
+    return problems
+
+
+_MAX_TRIAL = 2**62  # trial ids beyond this are not read as trials (they would not fit the issues table's int64)
 
 
 def _as_trial(value: str) -> int | None:
@@ -234,7 +363,7 @@ def _as_trial(value: str) -> int | None:
         number = float(value)
     except ValueError:
         return None
-    return int(number) if number.is_integer() else None
+    return int(number) if number.is_integer() and abs(number) < _MAX_TRIAL else None
 
 
 def _trial_ids(cells: pd.DataFrame) -> pd.Series:
@@ -242,14 +371,15 @@ def _trial_ids(cells: pd.DataFrame) -> pd.Series:
     if "trial" not in cells:
         return pd.Series(pd.NA, index=cells.index, dtype="Int64")
     number = pd.to_numeric(cells["trial"], errors="coerce")
-    return number.where(np.floor(number) == number).astype("Int64")
+    return number.where((np.floor(number) == number) & (number.abs() < _MAX_TRIAL)).astype("Int64")
 
 
 # ------------------------------------------------------------------------------------------ cell and row checks
 
 
 # A failure is (record index, column, kind, found value, message); cell failures get their message only when
-# reported, because one problem is reported per (column, kind, trial) however many rows fail.
+# reported, because one problem is reported per (column, kind, trial) however many rows fail. Located failures add
+# the record's line, procedure and trial.
 _FAILURE_COLUMNS = ["index", "column", "kind", "found", "message"]
 
 
@@ -275,33 +405,119 @@ def _cell_failures(layout: _Layout, text: _Text) -> tuple[pd.DataFrame, pd.DataF
         keys = (cells["procedure"].astype(str) + " trial " + trial).loc[duplicated]
         first_index = keys.groupby(keys).transform(lambda s: s.index[0])
         later = [(index, "trial", "duplicate", key, f"duplicate trial id: {key} is also on row "
-                  f"{text.lines[first_index[index]]}; expected each trial id once per procedure")
+                  f"{text.lines[first_index[index] - text.offset]}; expected each trial id once per procedure")
                  for index, key in keys.items() if index != first_index[index]]
         failures = pd.concat([failures, pd.DataFrame(later, columns=_FAILURE_COLUMNS)], ignore_index=True)
     return failures, None
 
 
-def _time_failures(text: _Text, forces: pd.DataFrame) -> pd.DataFrame:
+def _locate(failures: pd.DataFrame, lines: np.ndarray, procedure: np.ndarray | str, trial: np.ndarray,
+            offset: int = 0) -> pd.DataFrame:
+    """``failures`` with each record's line, procedure and trial (arrays by record number - ``offset``)."""
+    at = failures["index"].to_numpy(dtype=int) - offset
+    return failures.assign(line=lines[at], procedure=procedure[at] if not isinstance(procedure, str) else procedure,
+                           trial=trial[at])
+
+
+def _keys_of(forces: pd.DataFrame, keyed: bool) -> np.ndarray:
+    """Each row's trial as one integer (0 for a recording): grouping by it factorizes the keys only once."""
+    if not keyed:
+        return np.zeros(len(forces), dtype=np.int64)
+    code = forces["procedure"].cat.codes.to_numpy().astype(np.int64)  # two procedures: one bit
+    return forces["trial"].to_numpy(dtype=np.int64) * 2 + code  # distinct for trial ids under 2**62
+
+
+def _time_failures(lines: np.ndarray, forces: pd.DataFrame, keyed: bool, keys: np.ndarray) -> pd.DataFrame:
     """Samples whose time is not after the previous sample of the same trial (of the recording), in file order.
 
-    ``forces`` holds the coerced rows that passed the cell checks, indexed by record.
+    ``forces`` holds the coerced rows that passed the cell checks, indexed by record; ``lines[record]`` its line;
+    ``keys`` each row's trial (:func:`_keys_of`).
     """
-    keys = ["procedure", "trial"] if "trial" in forces else []
 
     def previous_of(series: pd.Series) -> pd.Series:
-        return series.groupby([forces[k] for k in keys], sort=False).shift() if keys else series.shift()
+        return series.groupby(keys, sort=False, observed=True).shift()
 
     previous = previous_of(forces["t"])
     previous_index = previous_of(pd.Series(forces.index, index=forces.index))
     bad = forces[(previous >= forces["t"]).to_numpy()]
-    first = set(bad.drop_duplicates(keys).index if keys else bad.index[:1])
+    first = set(bad.drop_duplicates(["procedure", "trial"]).index if keyed else bad.index[:1])
     return pd.DataFrame([
         (i, "t", "order", row.t,
-         f"time not strictly increasing{f' within {row.procedure} trial {row.trial}' if keys else ''}: expected "
-         f"t > {float(previous.at[i])!r} (row {text.lines[int(previous_index.at[i])]}), found {float(row.t)!r}"
+         f"time not strictly increasing{f' within {row.procedure} trial {row.trial}' if keyed else ''}: expected "
+         f"t > {float(previous.at[i])!r} (row {lines[int(previous_index.at[i])]}), found {float(row.t)!r}"
          if i in first else None)
         for i, row in zip(bad.index, bad.itertuples(index=False))
     ], columns=_FAILURE_COLUMNS)
+
+
+def _trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits: Limits) -> pd.DataFrame:
+    """Trials (or the recording) that resampling cannot use or that are not a recording in seconds and newtons:
+    a start at or after T, a clock that reads as milliseconds, no force at all; each at the trial's first row."""
+    if forces.empty:
+        return pd.DataFrame(columns=_FAILURE_COLUMNS)
+    t = forces["t"]
+    grouped = t.groupby(keys, sort=False, observed=True)
+    first = (grouped.cumcount() == 0).to_numpy()
+
+    def per_trial(series: pd.Series, how: str) -> np.ndarray:
+        return series.groupby(keys, sort=False, observed=True).transform(how).to_numpy()[first]
+
+    start = t.to_numpy()[first]
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = per_trial(t, "last") - start
+    step = per_trial(grouped.diff(), "median")
+    peak = per_trial(pd.Series(np.maximum.reduce([np.abs(forces[a].to_numpy()) for a in FORCE_AXES]),
+                               index=forces.index), "max")
+    heads = forces[first]
+    rows = []
+    for i, (index, head) in enumerate(zip(heads.index, heads.itertuples(index=False))):
+        within = f" in {head.procedure} trial {head.trial}" if keyed else ""
+        if not start[i] < limits.duration:
+            rows.append((index, "t", "start", start[i], f"trial starts at or after T{within}: first sample at "
+                         f"t = {start[i]!r} s, expected t < T = {limits.duration:g} s (preprocess.duration): "
+                         "resampling keeps [t0, T], which holds nothing"))
+        if span[i] > _MS_SPAN_FACTOR * limits.duration or step[i] > _MS_STEP:
+            rows.append((index, "t", "unit", start[i], f"time looks like milliseconds, not seconds{within}: the "
+                         f"samples span {span[i]:g} with a median step of {step[i]:g}; expected t in seconds "
+                         f"(SPEC §2): a trial under {_MS_SPAN_FACTOR:g} T = {_MS_SPAN_FACTOR * limits.duration:g} "
+                         f"s long with a median step under {_MS_STEP:g} s"))
+        if keyed and not peak[i] >= _NO_FORCE:
+            rows.append((index, None, "no_force", peak[i], f"no force recorded{within}: every |fx|, |fy|, |fz| "
+                         f"is under {_NO_FORCE:g} N (largest {peak[i]:g} N); expected a push: a trial without "
+                         "force has no scale for preprocess.normalize"))
+    return pd.DataFrame(rows, columns=_FAILURE_COLUMNS)
+
+
+def _also(lines: Sequence[int], total: int) -> str:
+    """`` (also rows 7, 9, ...: 12 rows in all)`` after the message of the first of ``total`` failing rows."""
+    if total <= 1:
+        return ""
+    more = ", ".join(str(n) for n in lines[1:1 + _MORE_ROWS_SHOWN]) + (", ..." if total > 1 + _MORE_ROWS_SHOWN
+                                                                      else "")
+    return f" (also rows {more}: {total} rows in all)"
+
+
+def _range_problems(file: str, forces: pd.DataFrame, lines: np.ndarray, keyed: bool,
+                    limits: Limits) -> list[Problem]:
+    """Forces beyond ``limits.max_force``: one problem per (axis, trial), its first row, the others listed after.
+    Grouped on arrays, not rows, since a file in another unit has every sample out of range."""
+    problems = []
+    for axis in FORCE_AXES:
+        values = forces[axis].to_numpy()
+        with np.errstate(invalid="ignore"):
+            at = np.flatnonzero(~(np.abs(values) <= limits.max_force))
+        if not at.size:
+            continue
+        frame = pd.DataFrame({"at": at, "trial": forces["trial"].to_numpy()[at] if keyed else 0,
+                              "procedure": forces["procedure"].to_numpy()[at] if keyed else ""})
+        for (procedure, trial), group in frame.groupby(["procedure", "trial"], sort=False):
+            rows = lines[forces.index.to_numpy()[group["at"].to_numpy()[:1 + _MORE_ROWS_SHOWN]]]
+            found = float(values[group["at"].iloc[0]])
+            problems.append(Problem(
+                file, int(rows[0]), axis, f"implausible force: expected |{axis}| <= {limits.max_force:g} N "
+                f"(data.max_force_newtons), found {found!r}; forces are in newtons (SPEC §2)" + _also(rows, len(group)),
+                procedure=str(procedure) if keyed else None, trial=int(trial) if keyed else None))
+    return problems
 
 
 def _cell_message(layout: _Layout, column: str, kind: str, found: str) -> str:
@@ -309,26 +525,19 @@ def _cell_message(layout: _Layout, column: str, kind: str, found: str) -> str:
     return message + (_suggest(column, found) if kind.startswith("isin") else "")
 
 
-def _row_problems(file: str, layout: _Layout, text: _Text, failures: pd.DataFrame) -> list[Problem]:
-    """One problem per (column, kind, trial): the first failing row, with the other rows listed after it."""
+def _row_problems(file: str, layout: _Layout, failures: pd.DataFrame) -> list[Problem]:
+    """One problem per (column, kind, trial) of located failures: the first failing row, the others listed after."""
     if failures.empty:
         return []
-    index = failures["index"].to_numpy(dtype=int)
-    procedure = text.cells["procedure"].to_numpy()[index] if layout.keyed else ""
-    failures = failures.assign(
-        line=text.lines[index], procedure=procedure, trial=text.trials.to_numpy()[index],
-    ).sort_values("line", kind="stable")
+    failures = failures.sort_values("line", kind="stable")
     problems = []
     for _, group in failures.groupby(["column", "kind", "procedure", "trial"], sort=False, dropna=False):
         first = group.iloc[0]
         message = first["message"] or _cell_message(layout, first["column"], first["kind"], first["found"])
-        if len(group) > 1:
-            more = ", ".join(str(n) for n in group["line"].iloc[1:1 + _MORE_ROWS_SHOWN])
-            more += ", ..." if len(group) > 1 + _MORE_ROWS_SHOWN else ""
-            message += f" (also rows {more}: {len(group)} rows in all)"
-        trial = first["trial"]
+        trial, column = first["trial"], first["column"]
         problems.append(Problem(
-            file, int(first["line"]), str(first["column"]), message,
+            file, int(first["line"]), None if pd.isna(column) else str(column),
+            message + _also(group["line"].tolist(), len(group)),
             procedure=str(first["procedure"]) or None, trial=None if pd.isna(trial) else int(trial),
         ))
     return problems
@@ -336,24 +545,88 @@ def _row_problems(file: str, layout: _Layout, text: _Text, failures: pd.DataFram
 
 @dataclass
 class _Table:
-    text: _Text | None  # None when the table could not be read (problems say why)
+    keys: pd.DataFrame | None  # None when the table could not be read; else its (procedure, trial) keys, see _keys
     coerced: pd.DataFrame | None  # rows that passed the cell checks, typed by the schema
     problems: list[Problem]
+    records: int = 0  # well-formed records
 
 
-def _check_table(data: TableData, file: str, layout: _Layout) -> _Table:
-    """Every problem of one table that it shows on its own, and its rows that pass."""
+_KEY_COLUMNS = ["procedure", "trial", "first", "last", "count"]
+
+
+def _keys(text: _Text) -> pd.DataFrame:
+    """The (procedure, trial) keys of a piece's records with an integer trial id: first and last line, count."""
+    ok = text.trials.notna().to_numpy()
+    frame = pd.DataFrame({"procedure": text.cells["procedure"].to_numpy()[ok],
+                          "trial": text.trials.to_numpy()[ok].astype(np.int64), "line": text.lines[ok]})
+    return frame.groupby(["procedure", "trial"], sort=False)["line"].agg(
+        first="min", last="max", count="size").reset_index()
+
+
+def _compact(typed: pd.DataFrame) -> pd.DataFrame:
+    """Typed rows with ``procedure`` as a categorical (two categories, not a string object per row)."""
+    if "procedure" in typed:
+        typed = typed.assign(procedure=pd.Categorical(typed["procedure"], categories=_PROCEDURES))
+    return typed
+
+
+_PROCEDURES = sorted(VOCABULARY["procedure"])
+
+
+def _check_pieces(pieces: Iterator[_Text], file: str, layout: _Layout, limits: Limits) -> _Table:
     problems: list[Problem] = []
-    text = _read_text(data, file, layout, problems)
-    if text is None:
-        return _Table(None, None, problems)
-    failures, coerced = _cell_failures(layout, text)
-    if coerced is None:
-        # The rows left once the failing ones are gone pass the schema; validating them gives them its types.
-        coerced = layout.schema.validate(text.cells.drop(index=failures["index"].unique()))
+    failures, coerced, lines, summaries = [], [], [], []
+    for text in pieces:
+        problems += _field_problems(file, layout, text)
+        found, typed = _cell_failures(layout, text)
+        if typed is None:
+            # The rows left once the failing ones are gone pass the schema; validating them gives them its types.
+            typed = layout.schema.validate(text.cells.drop(index=found["index"].unique()))
+            procedure = text.cells["procedure"].to_numpy() if layout.keyed else ""
+            failures.append(_locate(found, text.lines, procedure, text.trials.to_numpy(), text.offset))
+        coerced.append(_compact(typed))
+        lines.append(text.lines)
+        if layout.keyed:
+            summaries.append(_keys(text))
+        del text
+    forces = pd.concat(coerced) if len(coerced) > 1 else coerced[0]
+    del coerced
+    lines = np.concatenate(lines)
     if "t" in layout.columns:
-        failures = pd.concat([failures, _time_failures(text, coerced)], ignore_index=True)
-    return _Table(text, coerced, problems + _row_problems(file, layout, text, failures))
+        keys = _keys_of(forces, layout.keyed)
+        for found in (_time_failures(lines, forces, layout.keyed, keys),
+                      _trial_failures(forces, layout.keyed, keys, limits)):
+            if len(found):
+                typed = forces.loc[found["index"]]
+                procedure = typed["procedure"].to_numpy() if layout.keyed else ""
+                trial = typed["trial"].to_numpy() if layout.keyed else np.full(len(found), None)
+                failures.append(found.assign(line=lines[found["index"].to_numpy(dtype=int)], procedure=procedure,
+                                             trial=trial))
+        problems += _range_problems(file, forces, lines, layout.keyed, limits)
+    failures = [f for f in failures if len(f)]
+    problems += _row_problems(file, layout, pd.concat(failures, ignore_index=True) if failures
+                              else pd.DataFrame())
+    keys = pd.DataFrame(columns=_KEY_COLUMNS)
+    if layout.keyed:
+        keys = pd.concat(summaries).groupby(["procedure", "trial"], sort=False).agg(
+            first=("first", "min"), last=("last", "max"), count=("count", "sum")).reset_index()
+        forces["procedure"] = forces["procedure"].astype(object)  # in place: the other columns are not copied
+    return _Table(keys, forces, problems, len(lines))
+
+
+def _check_table(data: TableData | Path, file: str, layout: _Layout, limits: Limits) -> _Table:
+    """Every problem of one table that it shows on its own, and its rows that pass. A table without uniqueness
+    rules (forces) is read a piece at a time."""
+    try:
+        if isinstance(data, pd.DataFrame):
+            return _check_pieces(iter([_frame_text(data, file, layout)]), file, layout, limits)
+        size = _CHUNK_BYTES if layout.schema.unique is None else None
+        try:
+            return _check_pieces(_text_pieces(data, file, layout, size), file, layout, limits)
+        except _WholeText:
+            return _check_pieces(_text_pieces(data, file, layout, None), file, layout, limits)
+    except _Unreadable as err:
+        return _Table(None, None, err.problems)
 
 
 def _forces_layout(data: TableData, layout: str) -> _Layout:
@@ -375,8 +648,8 @@ def _forces_layout(data: TableData, layout: str) -> _Layout:
     return FORCES_LAYOUTS["recording" if recording else "forces"]
 
 
-def read_forces(data: TableData, *, source: str | os.PathLike,
-                layout: str = "forces") -> tuple[pd.DataFrame, list[Problem]]:
+def read_forces(data: TableData, *, source: str | os.PathLike, layout: str = "forces",
+                duration: float | None = None, max_force: float | None = None) -> tuple[pd.DataFrame, list[Problem]]:
     """The rows of one forces table that pass the cell checks (typed: ``t, fx, fy, fz`` float64, ``trial`` int64)
     and every problem of the table in file order, each naming ``source``, its row and what was expected.
 
@@ -385,18 +658,21 @@ def read_forces(data: TableData, *, source: str | os.PathLike,
     ``forces.csv`` (SPEC §2: ``procedure,trial,t,fx,fy,fz``, time increasing within each trial); ``recording``,
     the samples of one recording (``t,fx,fy,fz``, time increasing); ``either``, a recording when the header names
     neither ``procedure`` nor ``trial``, else ``forces``. Rules that need ``trials.csv`` (every trial listed there)
-    are the folder validator's (:func:`validate_participant`).
+    are the folder validator's (:func:`validate_participant`). ``duration`` (T, ``preprocess.duration``) and
+    ``max_force`` (``data.max_force_newtons``) bound what is plausible, see :func:`limits` (default: the project's
+    params).
     """
     chosen = _forces_layout(data, layout)
-    table = _check_table(data, str(source), chosen)
+    table = _check_table(data, str(source), chosen, limits(duration, max_force))
     coerced = table.coerced if table.coerced is not None else chosen.schema.validate(
         pd.DataFrame({c: pd.Series(dtype=str) for c in chosen.columns}))
     return coerced.reset_index(drop=True), sorted(table.problems, key=lambda p: p.row or 0)
 
 
-def validate_forces(data: TableData, *, source: str | os.PathLike, layout: str = "forces") -> list[Problem]:
+def validate_forces(data: TableData, *, source: str | os.PathLike, layout: str = "forces",
+                    duration: float | None = None, max_force: float | None = None) -> list[Problem]:
     """Every problem of one forces table (empty list when it meets the contract); see :func:`read_forces`."""
-    return read_forces(data, source=source, layout=layout)[1]
+    return read_forces(data, source=source, layout=layout, duration=duration, max_force=max_force)[1]
 
 
 # ---------------------------------------------------------------------------------------- one participant folder
@@ -412,15 +688,17 @@ class CheckedParticipant:
     forces: pd.DataFrame | None
 
 
-def _check_file(path: Path, layout: _Layout) -> _Table:
+def _check_file(path: Path, layout: _Layout, bounds: Limits) -> _Table:
     if not path.is_file():
         return _Table(None, None, [Problem(str(path), None, None, f"missing file: expected {path.name} with "
                                                                   f"columns {','.join(layout.columns)}")])
-    return _check_table(path.read_bytes(), str(path), layout)
+    return _check_table(path, str(path), layout, bounds)
 
 
-def check_participant(folder: str | Path) -> CheckedParticipant:
-    """Validate one participant folder: each file on its own, then the rules across the two files."""
+def check_participant(folder: str | Path, *, duration: float | None = None,
+                      max_force: float | None = None) -> CheckedParticipant:
+    """Validate one participant folder: each file on its own, then the rules across the two files. ``duration``
+    and ``max_force``: the plausibility bounds of :func:`limits` (default: the project's params)."""
     folder = Path(folder)
     participant = folder.name
     if not folder.is_dir():
@@ -429,41 +707,38 @@ def check_participant(folder: str | Path) -> CheckedParticipant:
     if not any(folder.iterdir()):
         return CheckedParticipant(participant, [Problem(str(folder), None, None, f"empty folder: expected {TRIALS} "
                                   f"and {FORCES}", participant)], None, None)
-    trials = _check_file(folder / TRIALS, _TRIALS_LAYOUT)
-    forces = _check_file(folder / FORCES, FORCES_LAYOUTS["forces"])
+    bounds = limits(duration, max_force)
+    trials = _check_file(folder / TRIALS, _TRIALS_LAYOUT, bounds)
+    forces = _check_file(folder / FORCES, FORCES_LAYOUTS["forces"], bounds)
     problems = trials.problems + forces.problems
-    if trials.text is not None and trials.text.cells.empty:
+    if trials.keys is not None and trials.records == 0:
         problems.append(Problem(str(folder / TRIALS), None, None, "no trials: expected at least one data row"))
-    if trials.text is not None and forces.text is not None:
-        problems += _cross_file_problems(folder, trials.text, forces.text)
+    if trials.keys is not None and forces.keys is not None:
+        problems += _cross_file_problems(folder, trials.keys, forces.keys)
     problems.sort(key=lambda p: (Path(p.file).name != TRIALS, p.file, p.row or 0))
     problems = [replace(p, participant=participant) for p in problems]
     return CheckedParticipant(participant, problems, trials.coerced, forces.coerced)
 
 
-def _cross_file_problems(folder: Path, trials: _Text, forces: _Text) -> list[Problem]:
-    """Trials listed without samples, and samples of trials that ``trials.csv`` does not list."""
-    trial_keys = pd.MultiIndex.from_arrays([trials.cells["procedure"], trials.trials])
-    sample_keys = pd.MultiIndex.from_arrays([forces.cells["procedure"], forces.trials])
-    problems = []
-    for i in np.flatnonzero(~trial_keys.isin(sample_keys) & trials.trials.notna().to_numpy()):
-        procedure, trial = trial_keys[i]
-        problems.append(Problem(str(folder / TRIALS), int(trials.lines[i]), None,
-                                f"no samples: expected rows of {procedure} trial {trial} in {FORCES}, found none",
-                                procedure=procedure, trial=int(trial)))
-    orphan = ~sample_keys.isin(trial_keys) & forces.trials.notna().to_numpy()
-    if orphan.any():
-        frame = pd.DataFrame({"procedure": sample_keys.get_level_values(0)[orphan],
-                              "trial": sample_keys.get_level_values(1)[orphan], "line": forces.lines[orphan]})
-        for (procedure, trial), group in frame.groupby(["procedure", "trial"], sort=False):
-            problems.append(Problem(
-                str(folder / FORCES), int(group["line"].iloc[0]), "trial",
-                f"samples without a trial: {len(group)} row(s) of {procedure} trial {trial} (lines "
-                f"{group['line'].iloc[0]}-{group['line'].iloc[-1]}), expected a row for it in {TRIALS}",
-                procedure=procedure, trial=int(trial)))
+def _cross_file_problems(folder: Path, trials: pd.DataFrame, forces: pd.DataFrame) -> list[Problem]:
+    """Trials listed without samples, and samples of trials that ``trials.csv`` does not list (from the two
+    tables' keys)."""
+    trial_keys = pd.MultiIndex.from_frame(trials[["procedure", "trial"]])
+    sample_keys = pd.MultiIndex.from_frame(forces[["procedure", "trial"]])
+    problems = [Problem(str(folder / TRIALS), int(row.first), None,
+                        f"no samples: expected rows of {row.procedure} trial {row.trial} in {FORCES}, found none",
+                        procedure=row.procedure, trial=int(row.trial))
+                for row in trials[~trial_keys.isin(sample_keys)].itertuples(index=False)]
+    problems += [Problem(str(folder / FORCES), int(row.first), "trial",
+                         f"samples without a trial: {row.count} row(s) of {row.procedure} trial {row.trial} (lines "
+                         f"{row.first}-{row.last}), expected a row for it in {TRIALS}",
+                         procedure=row.procedure, trial=int(row.trial))
+                 for row in forces[~sample_keys.isin(trial_keys)].itertuples(index=False)]
     return problems
 
 
-def validate_participant(folder: str | Path) -> list[Problem]:
-    """Every problem of one participant folder (empty list when it meets the contract)."""
-    return check_participant(folder).problems
+def validate_participant(folder: str | Path, *, duration: float | None = None,
+                         max_force: float | None = None) -> list[Problem]:
+    """Every problem of one participant folder (empty list when it meets the contract); see
+    :func:`check_participant`."""
+    return check_participant(folder, duration=duration, max_force=max_force).problems

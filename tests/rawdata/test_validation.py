@@ -221,3 +221,60 @@ def test_the_folder_validator_checks_forces_csv_with_the_same_validator(tmp_path
     in_folder = [p for p in validate_participant(folder) if Path(p.file).name == "forces.csv"]
     alone = validate_forces((folder / "forces.csv").read_bytes(), source=folder / "forces.csv")
     assert len(alone) == 2 and in_folder == [replace(p, participant="p02") for p in alone]
+
+
+# ------------------------------------------------------------------------------------------- plausibility checks
+
+
+def _one_trial(folder: Path, t: list[float], fx: list[float]) -> Path:
+    return write_participant(folder, [["phrase_to_force", 0, "", "", ""]],
+                             [["phrase_to_force", 0, ti, fi, 0.5, 0.0] for ti, fi in zip(t, fx)])
+
+
+@pytest.mark.parametrize("t, fx, row, column, expected", [
+    ([4.0, 4.5], [1.0, 2.0], 2, "t", "expected t < T = 4 s (preprocess.duration)"),
+    ([0.0, 10.0, 20.0], [1.0, 2.0, 1.0], 2, "t", "time looks like milliseconds"),
+    ([0.0, 50.0], [1.0, 2.0], 2, "t", "time looks like milliseconds"),
+    ([0.0, 0.01, 0.02], [1.0, 1e300, 2.0], 3, "fx", "implausible force: expected |fx| <= 1000 N"),
+])
+def test_implausible_trials_are_problems_with_file_row_and_column(tmp_path, t, fx, row, column, expected):
+    folder = _one_trial(tmp_path / "p00", t, fx)
+    [problem] = validate_participant(folder, duration=4.0, max_force=1000.0)
+    assert (Path(problem.file).name, problem.row, problem.column, problem.trial) == ("forces.csv", row, column, 0)
+    assert expected in problem.message
+    with pytest.raises(RawDataError, match="problem"):
+        load_raw(folder, duration=4.0, max_force=1000.0)
+
+
+def test_a_trial_without_force_is_a_problem(tmp_path):
+    folder = write_participant(tmp_path / "p00", [["phrase_to_force", 0, "", "", ""]],
+                               [["phrase_to_force", 0, t, 0.0, 0.0, 0.0] for t in (0.0, 0.1)])
+    [problem] = validate_participant(folder, duration=4.0, max_force=1000.0)
+    assert "no force recorded" in problem.message and problem.row == 2
+
+
+def test_the_bounds_come_from_the_arguments(tmp_path):
+    folder = _one_trial(tmp_path / "p00", [2.0, 2.5], [1.0, 2.0])
+    assert validate_participant(folder, duration=4.0, max_force=1000.0) == []
+    assert "t < T = 2 s" in validate_participant(folder, duration=2.0, max_force=1000.0)[0].message
+    assert "|fx| <= 1.5 N" in validate_participant(folder, duration=4.0, max_force=1.5)[0].message
+
+
+@pytest.mark.parametrize("delimiter, name", [(";", "';'"), ("\t", "tab")])
+def test_another_delimiter_is_named(tmp_path, delimiter, name):
+    folder = write_participant(tmp_path / "p00", *valid_rows(2, 3))
+    text = (folder / "forces.csv").read_text().replace(",", delimiter)
+    (folder / "forces.csv").write_text(text)
+    [problem] = validate_participant(folder)
+    assert problem.message.startswith(f"forces.csv uses {name} as delimiter; expected ','")
+    assert problem.row == 1
+
+
+def test_skip_drops_the_implausible_trial_and_lists_it(tmp_path):
+    trials, forces = valid_rows(3, 4)
+    forces[5][3] = 5000.0  # trial 1
+    write_participant(tmp_path / "raw" / "p00", trials, forces)
+    table, issues = load_raw(tmp_path / "raw", on_invalid="skip", duration=4.0, max_force=1000.0)
+    assert list(table["trial"]) == [0, 2]
+    assert issues[["trial", "row", "column"]].values.tolist() == [[1, 7, "fx"]]
+    assert "implausible force" in issues["problem"].iloc[0]
