@@ -21,7 +21,7 @@ def main() -> None:
     params = io.load_params()
     data, paths = params["data"], params["paths"]
     trials, issues_file = paths["trials"], paths["ingest_issues"]
-    with stage_run("ingest", params, keys=["data"]) as run:
+    with stage_run("ingest", params, keys=["data", "preprocess.duration"]) as run:
         try:
             table, issues = load_raw(data["raw_dir"], on_invalid=data.get("on_invalid", "fail"),
                                      duration=params["preprocess"]["duration"], max_force=data["max_force_newtons"])
