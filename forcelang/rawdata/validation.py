@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import csv
 import difflib
+import functools
 import io
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -427,48 +428,89 @@ def _keys_of(forces: pd.DataFrame, keyed: bool) -> np.ndarray:
     return forces["trial"].to_numpy(dtype=np.int64) * 2 + code  # distinct for trial ids under 2**62
 
 
-def _time_failures(lines: np.ndarray, forces: pd.DataFrame, keyed: bool, keys: np.ndarray) -> pd.DataFrame:
+#: Trials whose rows are contiguous (the usual file) are checked on their runs of rows, without grouping; up to
+#: this many runs (a median each), beyond that as groups.
+_MAX_RUNS = 100_000
+
+
+def _runs(keys: np.ndarray) -> np.ndarray | None:
+    """The first position of each trial's rows when every trial's rows are one contiguous run (``keys``: each
+    row's trial, :func:`_keys_of`), in file order; None when some trial's rows are split or there are no rows."""
+    if not len(keys):
+        return None
+    starts = np.concatenate([[0], np.flatnonzero(keys[1:] != keys[:-1]) + 1])
+    if len(starts) > _MAX_RUNS or len(np.unique(keys[starts])) != len(starts):
+        return None
+    return starts
+
+
+def _time_failures(lines: np.ndarray, forces: pd.DataFrame, keyed: bool, keys: np.ndarray,
+                   starts: np.ndarray | None = None) -> pd.DataFrame:
     """Samples whose time is not after the previous sample of the same trial (of the recording), in file order.
 
     ``forces`` holds the coerced rows that passed the cell checks, indexed by record; ``lines[record]`` its line;
-    ``keys`` each row's trial (:func:`_keys_of`).
+    ``keys`` each row's trial (:func:`_keys_of`); ``starts`` the first row of each run when trials are contiguous
+    (:func:`_runs`): the previous sample is then the row before, and nothing is grouped.
     """
+    t = forces["t"].to_numpy()
+    if starts is not None:
+        at = np.flatnonzero(t[:-1] >= t[1:]) + 1
+        at = at[~np.isin(at, starts)]
+        previous, previous_index = t[at - 1], forces.index.to_numpy()[at - 1]
+    else:
+        def previous_of(series: pd.Series) -> np.ndarray:
+            return series.groupby(keys, sort=False, observed=True).shift().to_numpy()
 
-    def previous_of(series: pd.Series) -> pd.Series:
-        return series.groupby(keys, sort=False, observed=True).shift()
-
-    previous = previous_of(forces["t"])
-    previous_index = previous_of(pd.Series(forces.index, index=forces.index))
-    bad = forces[(previous >= forces["t"]).to_numpy()]
+        previous = previous_of(forces["t"])
+        at = np.flatnonzero(previous >= t)
+        previous = previous[at]
+        previous_index = previous_of(pd.Series(forces.index, index=forces.index))[at]
+    bad = forces.iloc[at]
     first = set(bad.drop_duplicates(["procedure", "trial"]).index if keyed else bad.index[:1])
     return pd.DataFrame([
         (i, "t", "order", row.t,
          f"time not strictly increasing{f' within {row.procedure} trial {row.trial}' if keyed else ''}: expected "
-         f"t > {float(previous.at[i])!r} (row {lines[int(previous_index.at[i])]}), found {float(row.t)!r}"
+         f"t > {float(previous[k])!r} (row {lines[int(previous_index[k])]}), found {float(row.t)!r}"
          if i in first else None)
-        for i, row in zip(bad.index, bad.itertuples(index=False))
+        for k, (i, row) in enumerate(zip(bad.index, bad.itertuples(index=False)))
     ], columns=_FAILURE_COLUMNS)
 
 
-def _trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits: Limits) -> pd.DataFrame:
+def _trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits: Limits,
+                    starts: np.ndarray | None = None) -> pd.DataFrame:
     """Trials (or the recording) that resampling cannot use or that are not a recording in seconds and newtons:
-    a start at or after T, a clock that reads as milliseconds, no force at all; each at the trial's first row."""
+    a start at or after T, a clock that reads as milliseconds, no force at all; each at the trial's first row.
+    ``starts``: see :func:`_time_failures` (each trial's figures from its run of rows, as the groups give them)."""
     if forces.empty:
         return pd.DataFrame(columns=_FAILURE_COLUMNS)
     t = forces["t"]
-    grouped = t.groupby(keys, sort=False, observed=True)
-    first = (grouped.cumcount() == 0).to_numpy()
+    if starts is not None:
+        values = t.to_numpy()
+        ends = np.append(starts[1:], len(values))
+        start = values[starts]
+        with np.errstate(over="ignore", invalid="ignore"):
+            span = values[ends - 1] - start
+            step = np.array([np.median(values[a + 1:b] - values[a:b - 1]) if b - a > 1 else np.nan
+                             for a, b in zip(starts.tolist(), ends.tolist())], dtype=np.float64)
+        peak = np.abs(forces[FORCE_AXES[0]].to_numpy())
+        for axis in FORCE_AXES[1:]:
+            np.maximum(peak, np.abs(forces[axis].to_numpy()), out=peak)
+        peak = np.maximum.reduceat(peak, starts)
+        heads = forces.iloc[starts]
+    else:
+        grouped = t.groupby(keys, sort=False, observed=True)
+        first = (grouped.cumcount() == 0).to_numpy()
 
-    def per_trial(series: pd.Series, how: str) -> np.ndarray:
-        return series.groupby(keys, sort=False, observed=True).transform(how).to_numpy()[first]
+        def per_trial(series: pd.Series, how: str) -> np.ndarray:
+            return series.groupby(keys, sort=False, observed=True).transform(how).to_numpy()[first]
 
-    start = t.to_numpy()[first]
-    with np.errstate(over="ignore", invalid="ignore"):
-        span = per_trial(t, "last") - start
-    step = per_trial(grouped.diff(), "median")
-    peak = per_trial(pd.Series(np.maximum.reduce([np.abs(forces[a].to_numpy()) for a in FORCE_AXES]),
-                               index=forces.index), "max")
-    heads = forces[first]
+        start = t.to_numpy()[first]
+        with np.errstate(over="ignore", invalid="ignore"):
+            span = per_trial(t, "last") - start
+        step = per_trial(grouped.diff(), "median")
+        peak = per_trial(pd.Series(np.maximum.reduce([np.abs(forces[a].to_numpy()) for a in FORCE_AXES]),
+                                   index=forces.index), "max")
+        heads = forces[first]
     rows = []
     for i, (index, head) in enumerate(zip(heads.index, heads.itertuples(index=False))):
         within = f" in {head.procedure} trial {head.trial}" if keyed else ""
@@ -573,9 +615,107 @@ def _compact(typed: pd.DataFrame) -> pd.DataFrame:
 _PROCEDURES = sorted(VOCABULARY["procedure"])
 
 
-def _check_pieces(pieces: Iterator[_Text], file: str, layout: _Layout, limits: Limits) -> _Table:
+def _record_bound(data: TableData | Path) -> int:
+    """At most this many records in ``data``: its line breaks plus one (a frame: its rows)."""
+    if isinstance(data, pd.DataFrame):
+        return len(data)
+    if isinstance(data, Path):
+        count = 1
+        with open(data, "rb") as fh:
+            while block := fh.read(4 * _CHUNK_BYTES):
+                count += block.count(b"\n")
+        return count
+    return data.count(b"\n" if isinstance(data, bytes) else "\n") + 1
+
+
+class _Gather:
+    """1-D arrays gathered into one, as :func:`numpy.concatenate` would: the first kept as it is; from the second
+    on, copied into one array of ``bound()`` items (untouched pages cost no memory), so the pieces and the whole
+    are never held at once."""
+
+    def __init__(self, bound: Callable[[], int]) -> None:
+        self._bound, self._first, self._whole, self._size = bound, None, None, 0
+
+    def add(self, part: np.ndarray) -> None:
+        if self._first is None and self._whole is None:
+            self._first = part
+            return
+        if self._whole is None:
+            first, self._first = self._first, None
+            self._whole = np.empty(self._bound(), dtype=first.dtype)
+            self._put(first)
+        self._put(part)
+
+    def _put(self, part: np.ndarray) -> None:
+        if part.dtype != self._whole.dtype:
+            raise TypeError(f"cannot gather {part.dtype} into {self._whole.dtype}")
+        self._whole[self._size:self._size + len(part)] = part
+        self._size += len(part)
+
+    def result(self) -> np.ndarray:
+        return self._first if self._whole is None else self._whole[:self._size]
+
+
+class _Frames:
+    """The typed rows of a table's pieces as one frame, as :func:`pandas.concat` would build it, each column
+    gathered (:class:`_Gather`) as the pieces come: a forces table is not held twice, as pieces and as a whole."""
+
+    def __init__(self, bound: Callable[[], int]) -> None:
+        self._bound = bound
+        self._frames: list[pd.DataFrame] = []
+        self._columns: dict[str, _Gather] | None = None
+
+    @staticmethod
+    def _gatherable(dtype: object) -> bool:
+        return isinstance(dtype, pd.CategoricalDtype) or (isinstance(dtype, np.dtype) and dtype.kind in "biuf")
+
+    def add(self, typed: pd.DataFrame) -> None:
+        if self._columns is not None:
+            self._put(typed)
+            return
+        self._frames.append(typed)
+        first = self._frames[0]
+        if len(self._frames) == 2 and list(typed.columns) == list(first.columns) and \
+                typed.dtypes.equals(first.dtypes) and all(self._gatherable(d) for d in first.dtypes):
+            self._template = first.iloc[:0]
+            self._index = _Gather(self._bound)
+            self._columns = {c: _Gather(self._bound) for c in first.columns}
+            for frame in self._frames:
+                self._put(frame)
+            self._frames = []
+
+    def _put(self, typed: pd.DataFrame) -> None:
+        if not typed.dtypes.equals(self._template.dtypes):
+            raise TypeError(f"cannot gather columns {typed.dtypes.tolist()} into {self._template.dtypes.tolist()}")
+        self._index.add(typed.index.to_numpy(dtype=np.int64))
+        for column, gather in self._columns.items():
+            values = typed[column]
+            gather.add(values.cat.codes.to_numpy() if isinstance(values.dtype, pd.CategoricalDtype)
+                       else values.to_numpy())
+
+    def result(self) -> pd.DataFrame:
+        if self._columns is None:
+            return pd.concat(self._frames) if len(self._frames) > 1 else self._frames[0]
+        index = self._index.result()
+        if not len(index):
+            return self._template
+        columns = {}
+        for column, gather in self._columns.items():
+            dtype = self._template[column].dtype
+            columns[column] = (pd.Categorical.from_codes(gather.result(), dtype=dtype)
+                               if isinstance(dtype, pd.CategoricalDtype) else gather.result())
+        consecutive = index[-1] - index[0] == len(index) - 1  # pd.concat gives a RangeIndex then
+        return pd.DataFrame(columns, index=pd.RangeIndex(index[0], index[0] + len(index)) if consecutive
+                            else pd.Index(index), copy=False)
+
+
+def _check_pieces(pieces: Iterator[_Text], file: str, layout: _Layout, limits: Limits,
+                  bound: Callable[[], int] = lambda: 0) -> _Table:
+    """``bound()``: at most this many records in all the pieces (asked once, on the second piece)."""
     problems: list[Problem] = []
-    failures, coerced, lines, summaries = [], [], [], []
+    bound = functools.cache(bound)
+    failures, summaries = [], []
+    coerced, lines = _Frames(bound), _Gather(bound)
     for text in pieces:
         problems += _field_problems(file, layout, text)
         found, typed = _cell_failures(layout, text)
@@ -584,18 +724,19 @@ def _check_pieces(pieces: Iterator[_Text], file: str, layout: _Layout, limits: L
             typed = layout.schema.validate(text.cells.drop(index=found["index"].unique()))
             procedure = text.cells["procedure"].to_numpy() if layout.keyed else ""
             failures.append(_locate(found, text.lines, procedure, text.trials.to_numpy(), text.offset))
-        coerced.append(_compact(typed))
-        lines.append(text.lines)
+        coerced.add(_compact(typed))
+        lines.add(text.lines)
         if layout.keyed:
             summaries.append(_keys(text))
         del text
-    forces = pd.concat(coerced) if len(coerced) > 1 else coerced[0]
+    forces = coerced.result()
     del coerced
-    lines = np.concatenate(lines)
+    lines = lines.result()
     if "t" in layout.columns:
         keys = _keys_of(forces, layout.keyed)
-        for found in (_time_failures(lines, forces, layout.keyed, keys),
-                      _trial_failures(forces, layout.keyed, keys, limits)):
+        starts = _runs(keys)
+        for found in (_time_failures(lines, forces, layout.keyed, keys, starts),
+                      _trial_failures(forces, layout.keyed, keys, limits, starts)):
             if len(found):
                 typed = forces.loc[found["index"]]
                 procedure = typed["procedure"].to_numpy() if layout.keyed else ""
@@ -622,7 +763,8 @@ def _check_table(data: TableData | Path, file: str, layout: _Layout, limits: Lim
             return _check_pieces(iter([_frame_text(data, file, layout)]), file, layout, limits)
         size = _CHUNK_BYTES if layout.schema.unique is None else None
         try:
-            return _check_pieces(_text_pieces(data, file, layout, size), file, layout, limits)
+            return _check_pieces(_text_pieces(data, file, layout, size), file, layout, limits,
+                                 lambda: _record_bound(data))
         except _WholeText:
             return _check_pieces(_text_pieces(data, file, layout, None), file, layout, limits)
     except _Unreadable as err:
