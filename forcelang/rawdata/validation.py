@@ -516,7 +516,7 @@ def _trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits:
         within = f" in {head.procedure} trial {head.trial}" if keyed else ""
         if not start[i] < limits.duration:
             rows.append((index, "t", "start", start[i], f"trial starts at or after T{within}: first sample at "
-                         f"t = {start[i]!r} s, expected t < T = {limits.duration:g} s (preprocess.duration): "
+                         f"t = {float(start[i])!r} s, expected t < T = {limits.duration:g} s (preprocess.duration): "
                          "resampling keeps [t0, T], which holds nothing"))
         if span[i] > _MS_SPAN_FACTOR * limits.duration or step[i] > _MS_STEP:
             rows.append((index, "t", "unit", start[i], f"time looks like milliseconds, not seconds{within}: the "
