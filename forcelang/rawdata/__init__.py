@@ -3,8 +3,10 @@
 Data flow: ``pickles --import_pickles--> data/raw/<participant>/{trials,forces}.csv --load_raw--> ingest ->
 data/interim/trials.parquet -> normalize -> ...``. One module per job:
 
-- :mod:`~forcelang.rawdata.validation` reads and validates CSV tables: a participant folder, or one forces table
-  (:func:`validate_forces`, also what ``describe`` checks a recording with); :class:`Problem`
+- :mod:`~forcelang.rawdata.validation` validates CSV tables: a participant folder, or one forces table
+  (:func:`validate_forces`, also what ``describe`` checks a recording with); it reads them through
+  :mod:`~forcelang.rawdata.csv_text`, checks plausibility with :mod:`~forcelang.rawdata.plausibility`, and reports
+  each finding as a :class:`Problem` (:mod:`~forcelang.rawdata.problems`)
 - :mod:`~forcelang.rawdata.loading` a raw root -> the trials table and its issues (:func:`load_raw`,
   :func:`issues_frame`, :class:`RawDataError`)
 - :mod:`~forcelang.rawdata.fingerprint` digests of the raw data (tracking, duplicate participants)
