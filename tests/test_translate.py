@@ -227,5 +227,6 @@ def test_describe_names_the_trial_of_a_raw_forces_csv_without_force(project, tmp
     trial = int(forces["trial"].min())
     result = CliRunner().invoke(app, ["describe", str(path), "--models-dir", str(project / "models")])
     assert result.exit_code == 1 and "Traceback" not in result.output
-    assert result.stderr.splitlines() == [f"error: {path}: phrase_to_force trial {trial}: no force: largest |F| 0 N "
-                                          "within [0, 4) s (at most 1e-06 N); nothing to describe"]
+    # the validator's plausibility check names it first: file, row, trial, what was expected
+    [line] = result.stderr.splitlines()
+    assert line.startswith(f"error: {path}, row ") and f"no force recorded in phrase_to_force trial {trial}" in line

@@ -19,10 +19,12 @@ from forcelang.io import load_params
 from forcelang.rawdata.problems import FAILURE_COLUMNS, MORE_ROWS_SHOWN, Problem, also
 from forcelang.vocab import FORCE_AXES
 
-#: A trial whose samples span more than this many T, or whose median time step is over _MS_STEP seconds, reads as
-#: a clock in milliseconds (SPEC §2 asks for seconds; the digitized trials last 0.2-6.8 s with steps of 0.3-11 ms).
+#: A trial whose samples span more than this many T, or whose median time step is over _MS_STEP seconds (judged
+#: on trials of at least _MS_MIN_SAMPLES samples: two samples far apart are a short recording, not a unit), reads
+#: as a clock in milliseconds (SPEC §2 asks for seconds; the digitized trials last 0.2-6.8 s, steps 0.3-11 ms).
 _MS_SPAN_FACTOR = 10.0
 _MS_STEP = 1.0
+_MS_MIN_SAMPLES = 5
 #: A trial whose largest |F| over the three axes is under this many newtons recorded no force: it has no
 #: participant scale (preprocess.normalize max_abs / rms divide by it).
 _NO_FORCE = 1e-6
@@ -129,7 +131,7 @@ def trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits: 
     if starts is not None:
         values = t.to_numpy()
         ends = np.append(starts[1:], len(values))
-        start = values[starts]
+        start, count = values[starts], ends - starts
         with np.errstate(over="ignore", invalid="ignore"):
             span = values[ends - 1] - start
             step = np.array([np.median(values[a + 1:b] - values[a:b - 1]) if b - a > 1 else np.nan
@@ -146,7 +148,7 @@ def trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits: 
         def per_trial(series: pd.Series, how: str) -> np.ndarray:
             return series.groupby(keys, sort=False, observed=True).transform(how).to_numpy()[first]
 
-        start = t.to_numpy()[first]
+        start, count = t.to_numpy()[first], per_trial(t, "size")
         with np.errstate(over="ignore", invalid="ignore"):
             span = per_trial(t, "last") - start
         step = per_trial(grouped.diff(), "median")
@@ -160,7 +162,7 @@ def trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits: 
             rows.append((index, "t", "start", start[i], f"trial starts at or after T{within}: first sample at "
                          f"t = {float(start[i])!r} s, expected t < T = {limits.duration:g} s (preprocess.duration): "
                          "resampling keeps [t0, T], which holds nothing"))
-        if span[i] > _MS_SPAN_FACTOR * limits.duration or step[i] > _MS_STEP:
+        if span[i] > _MS_SPAN_FACTOR * limits.duration or (count[i] >= _MS_MIN_SAMPLES and step[i] > _MS_STEP):
             rows.append((index, "t", "unit", start[i], f"time looks like milliseconds, not seconds{within}: the "
                          f"samples span {span[i]:g} with a median step of {step[i]:g}; expected t in seconds "
                          f"(SPEC §2): a trial under {_MS_SPAN_FACTOR:g} T = {_MS_SPAN_FACTOR * limits.duration:g} "

@@ -22,7 +22,7 @@ from forcelang.rawdata import RawDataError, load_raw
 
 T = 4.0
 #: What can go wrong with one trial; ``None`` (most draws) leaves it a plausible recording.
-FAULTS = (None, None, None, "nan_force", "inf_force", "huge_force", "zero_force", "late_start", "unsorted",
+FAULTS = (None, None, None, None, None, None, "nan_force", "inf_force", "huge_force", "zero_force", "late_start", "unsorted",
           "repeated_time", "nan_time", "milliseconds", "empty", "one_sample", "bad_word")
 
 

@@ -233,8 +233,8 @@ def _one_trial(folder: Path, t: list[float], fx: list[float]) -> Path:
 
 @pytest.mark.parametrize("t, fx, row, column, expected", [
     ([4.0, 4.5], [1.0, 2.0], 2, "t", "expected t < T = 4 s (preprocess.duration)"),
-    ([0.0, 10.0, 20.0], [1.0, 2.0, 1.0], 2, "t", "time looks like milliseconds"),
-    ([0.0, 50.0], [1.0, 2.0], 2, "t", "time looks like milliseconds"),
+    ([0.0, 10.0, 20.0, 30.0, 35.0], [1.0, 2.0, 1.0, 2.0, 1.0], 2, "t", "time looks like milliseconds"),  # steps
+    ([0.0, 50.0], [1.0, 2.0], 2, "t", "time looks like milliseconds"),  # span > 10 T
     ([0.0, 0.01, 0.02], [1.0, 1e300, 2.0], 3, "fx", "implausible force: expected |fx| <= 1000 N"),
 ])
 def test_implausible_trials_are_problems_with_file_row_and_column(tmp_path, t, fx, row, column, expected):
