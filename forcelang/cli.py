@@ -1,4 +1,6 @@
-"""The ``forcelang`` command: simulate, validate, import-pickles, add-participant, translate, describe.
+"""The ``forcelang`` command: raw data in, trained translators out, and the tools around the pipeline.
+
+Commands: simulate, validate, import-pickles, add-participant, translate, describe, fetch-sbert, exp-args.
 
 User errors (a bad file, a missing model, no project here) end as one line per problem on stderr, ``error: ...``
 saying what is wrong, where, and what to do, and exit code 1 (2 for usage errors, as click has it); only a bug
