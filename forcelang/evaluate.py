@@ -76,11 +76,7 @@ class Inputs:
         files = {"profiles": self.profiles, "index": self.index, "words": self.words}
         if self.phrase_table is not None:
             files["phrase_table"] = self.phrase_table
-        out = {}
-        for role, path in files.items():
-            with open(path, "rb") as fh:
-                out[role] = hashlib.file_digest(fh, "sha256").hexdigest()
-        return out
+        return {role: io.file_sha256(path) for role, path in files.items()}
 
 
 def split_seed(base_seed: int, setting: str, split_index: int) -> int:
@@ -192,7 +188,7 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     io.write_json(folder / f"{stem}.json", {
         "key": task["key"], "name": split["name"], "held_out": split["held_out"], "model": task["model"],
         "seed": task["seed"], "n_train": len(train), "n_test": len(test), "fit_seconds": round(fit_seconds, 3),
-        "npz_sha256": _file_sha256(folder / f"{stem}.npz"),
+        "npz_sha256": io.file_sha256(folder / f"{stem}.npz"),
     })
     return {"name": split["name"], "fit_seconds": fit_seconds}
 
@@ -202,11 +198,6 @@ CHECKPOINT_ARRAYS = ("row", "impulse", "pred_modifier", "pred_direction", *metri
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names its file."""
-
-
-def _file_sha256(path: Path) -> str:
-    with open(path, "rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def load_checkpoint(folder: Path, stem: str, test_rows: Sequence[int]) -> dict[str, np.ndarray]:
