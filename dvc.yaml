@@ -130,6 +130,7 @@ stages:
       - binary
       - train.threads
       - train.precision
+      - train.random_draws
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
@@ -160,6 +161,7 @@ stages:
       - models.sbert.${item.model}
       - train.threads
       - train.precision
+      - train.random_draws
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true
@@ -185,6 +187,7 @@ stages:
       - binary
       - train.threads
       - train.precision
+      - train.random_draws
     outs:
       - ${paths.models}/${item.model}
 
@@ -209,6 +212,7 @@ stages:
       - models.sbert.${item.model}
       - train.threads
       - train.precision
+      - train.random_draws
     outs:
       - ${paths.models}/${item.model}
 

@@ -103,7 +103,12 @@ DAE_S:
 
 train:
   threads: 1                     # torch threads per training process
-  precision: fp32                # fp32 (faithful) | bf16 (matmuls in bfloat16 autocast, fp32 master weights)
+  precision: fp32                # fp32 (faithful) | bf16 (matmuls in bfloat16 autocast, fp32 master weights) | auto (bf16
+                                 # where the CPU has AMX or AVX512-BF16, else fp32). fp32 stays the default until a
+                                 # full-protocol fp32/bf16 side by side on the digitized data is in (README: Performance)
+  random_draws: torch            # torch: nn.Dropout's bernoulli_ and uniform_ noise (authors' code) | lanes16:
+                                 # dropout masks and noise factors from 16-bit lanes of 64-bit draws (p rounded to
+                                 # 1/65536): same method, other draws, faster fits (README: Performance)
 
 # ---- experiments (SPEC §7) ----
 eval:

@@ -2,8 +2,10 @@
 
 (a) ``forcelang.evaluate.evaluate_setting`` for every model ``params.yaml`` declares (``models``; worker pool of ``eval.workers``, one
     torch thread per worker, metric words looked up in ``word_embeddings.npz``), exactly as the evaluate stages;
-(b) a plain loop in this process: each split, each model in turn with 2 torch threads, ModSim/DirSim by encoding the
-    predicted and true words with SBERT once per test trial.
+(b) a plain loop in this process, written the way the authors' code trains and scores: each split, each model in
+    turn with 2 torch threads, the neural nets trained by ``bench_train.plain_fit`` (the same ``nn.Sequential`` nets,
+    torch's default Adam, each DAE decoder called once per input, the loss read back every epoch), ModSim/DirSim by
+    encoding the predicted and true words with SBERT once per test trial.
 
 Both use the same splits, params (epochs overridden by ``--epochs``) and seeds. Prints the wall seconds of each, their
 ratio, and the full protocol's extrapolated time from (a)'s per-split fit times (neural fits scaled by
@@ -29,9 +31,14 @@ import typer
 
 from forcelang import io, metrics, sbert, vocab
 from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, resolve_workers, split_seed
-from forcelang.models import declared, make_model, phrase_vectors
+from forcelang.models import declared, make_model, phrase_vectors, spec
 from forcelang.models.training import set_threads
 from forcelang.splits import make_splits
+
+try:
+    from bench.bench_train import NEURAL, plain_fit
+except ModuleNotFoundError:  # run as a file, python bench/bench_grid.py
+    from bench_train import NEURAL, plain_fit  # type: ignore[no-redef]
 
 FULL_EPOCHS = 1024
 FULL_SEEDS = 30
@@ -67,7 +74,10 @@ def plain_way(splits: list[dict], params: dict, inputs: Inputs, models: list[str
         for name in models:
             model = make_model(params, name, phrase_vectors=vectors[name],
                                seed=split_seed(params[name].get("seed", 0), "in_distribution", i))
-            model.fit(impulse[train], [phrases[r] for r in train])
+            if spec(params, name).architecture in NEURAL:  # nn.Sequential, default Adam, the decoders run twice
+                plain_fit(model, impulse[train], [phrases[r] for r in train])
+            else:
+                model.fit(impulse[train], [phrases[r] for r in train])
             pred = model.phrase_to_force([phrases[r] for r in test]) * scale[test]
             metrics.fpacc(pred, impulse[test] * scale[test])
             metrics.fdacc(pred, impulse[test] * scale[test])

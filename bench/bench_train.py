@@ -2,7 +2,8 @@
 
 Run from the repo root::
 
-    python -m bench.bench_train [--epochs 1024] [--models DAE_S DAE_B ...] [--threads 1] [--reference-threads 2]
+    python -m bench.bench_train [--epochs 1024] [--models DAE_S DAE_B ...] [--precision fp32 bf16] [--threads 1]
+                                [--random-draws lanes16] [--reference-threads 2] [--no-reference]
 
 Models: those ``params.yaml`` declares (``models``), each built from its params section (``--epochs`` overrides
 ``epochs``). Data: ``paths.profiles`` + ``paths.index`` (+ ``paths.phrase_embeddings``) when they exist, else a
@@ -10,7 +11,8 @@ synthetic set of the same shape (420 ramps along random MVV directions over ``pr
 384-d phrase vectors). For every model it prints seconds per fit and, for the neural ones (``dmlp``, ``dae``),
 achieved GFLOP/s of
 
-- ``ours fp32`` / ``ours bf16``: the model's own ``fit`` (``train.precision`` fp32 / bf16) on ``--threads`` threads;
+- ``ours fp32`` / ``ours bf16``: the model's own ``fit`` (``train.precision`` fp32 / bf16) on ``--threads`` threads
+  (``ours fp32 lanes16``: with ``train.random_draws: lanes16``, where ``--random-draws`` asks for it);
 - ``plain``: the same nets (``nn.Sequential`` of ``nn.Linear`` / activation / ``nn.Dropout``, same seed and loss
   terms) trained by a loop as one writes it first, on ``--reference-threads`` threads.
 
@@ -21,9 +23,16 @@ progress bar (never in these fits; once at the end; plain: ``loss.item()`` every
 once on the stacked ``2n`` batch ``[z_f; z_p]`` (plain: twice on ``n`` rows, once per input), and wraps the
 forward pass in an autocast context (enabled for bf16 only).
 
+- ``bare fp32`` / ``bare bf16``: the hardware's figure for the same work, the *bare chain*: the model's layers as
+  plain ``addmm`` + ReLU steps on the same shapes (DAE: encoders on ``n`` rows, decoders on the stacked ``2n``), in
+  the same precision (bf16: the same autocast), a mean-square loss, backward and a fused Adam step, and nothing
+  else (no dropout, noise, phrase loss, contrastive term or progress). ``of bare`` is ours' GFLOP/s over the bare
+  chain's (the issue's target: >= 0.80).
+
 FLOPs are counted from the layer sizes only: ``2 * in * out`` per sample per linear layer forward, times 3 for
 forward + backward (nothing subtracted, e.g. for the first layer's unneeded input gradient); the DAE decoders run on
-``2n`` rows (reconstruction + translation), the encoders on ``n``. GFLOP/s use wall time; ``cpu s/fit`` is the
+``2n`` rows (reconstruction + translation), the encoders on ``n``. Every run is timed ``--repeats`` times, round robin over the runs of a model, and the best is printed (a slow spell
+of a shared machine then hits every run alike). GFLOP/s use wall time; ``cpu s/fit`` is the
 process CPU time (all threads), steadier than wall time on a shared machine. Timings on a shared machine are noisy.
 """
 
@@ -33,7 +42,7 @@ import copy
 import time
 from itertools import pairwise
 from pathlib import Path
-from typing import Any, List, Mapping, Optional
+from typing import Any, Callable, List, Mapping, Optional
 
 import numpy as np
 import pandas as pd
@@ -45,7 +54,7 @@ from forcelang import io, vocab
 from forcelang.models import declared, make_model, phrase_vectors, spec
 from forcelang.models.base import PhraseVectors, Translator
 from forcelang.models.dmlp import DMLP
-from forcelang.models.training import multiplicative_noise, seeded, set_threads
+from forcelang.models.training import multiplicative_noise, native_bf16, seeded, set_threads
 from forcelang.phrases import PhraseTable
 
 try:
@@ -91,13 +100,16 @@ def flops_per_epoch(architecture: str, section: Mapping[str, Any], f: int, p: in
 
 
 def build(params: Mapping[str, Any], name: str, vectors: PhraseVectors, *, epochs: int | None = None,
-          precision: str | None = None) -> Translator:
-    """Model ``name`` from its params section, with ``epochs`` / ``train.precision`` overridden where given."""
+          precision: str | None = None, random_draws: str | None = None) -> Translator:
+    """Model ``name`` from its params section, with ``epochs`` / ``train.precision`` / ``train.random_draws``
+    overridden where given."""
     run = copy.deepcopy(dict(params))
     if epochs is not None and "epochs" in run[name]:
         run[name]["epochs"] = epochs
     if precision is not None:
         run["train"]["precision"] = precision
+    if random_draws is not None:
+        run["train"]["random_draws"] = random_draws
     return make_model(run, name, phrase_vectors=vectors)
 
 
@@ -110,7 +122,8 @@ def timed_fit(fit) -> tuple[float, float]:
 
 # ---------------------------------------------------------------- the plain reference loop
 def plain_fit(model: Translator, impulse: np.ndarray, phrases: list[vocab.Phrase]) -> tuple[float, float]:
-    """Train ``model``'s nets (its own architecture, seed and loss terms) with the loop one writes first."""
+    """Train ``model``'s nets (its own architecture, seed and loss terms) with the loop one writes first, the way
+    the authors' code trains; ``model`` is left fitted (it predicts with those nets). Returns the timing."""
     codec, p = model.codec, model.params
     x_f, x_p, t_p = torch.from_numpy(impulse), codec.encode(phrases), codec.targets(phrases)
     with seeded(p["seed"]):
@@ -134,7 +147,44 @@ def plain_fit(model: Translator, impulse: np.ndarray, phrases: list[vocab.Phrase
                 loss.backward()
                 optimizer.step()
                 loss.item()
-        return timed_fit(loop)
+        timing = timed_fit(loop)
+    nets.eval()
+    model.nets_, model.force_dim_, model.n_train_, model.loss_ = nets, x_f.shape[1], len(x_f), float("nan")
+    return timing
+
+
+# ---------------------------------------------------------------- the bare chain of the same shapes
+def bare_fit(architecture: str, section: Mapping[str, Any], f: int, p: int, n: int, *, epochs: int,
+             precision: str, seed: int = 0) -> tuple[float, float]:
+    """Time ``epochs`` steps of the bare chain of the model's shapes (module docstring)."""
+    once, twice = layer_sizes(architecture, section, f, p)
+    with seeded(seed):
+        nets = [[(torch.randn(b, a) / a ** 0.5, torch.zeros(b)) for a, b in pairwise(sizes)] for sizes in once + twice]
+        leaves = [t.requires_grad_() for net in nets for layer in net for t in layer]
+        x_f, x_p = torch.randn(n, f), torch.randn(n, p)
+    optimizer = torch.optim.Adam(leaves, lr=1e-3, fused=True)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+    def run(net: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+        for i, (w, b) in enumerate(net):
+            x = torch.addmm(b, x, w.t())
+            x = torch.relu(x) if i < len(net) - 1 else x
+        return x
+
+    def loop() -> None:
+        for _ in range(epochs):
+            with autocast:
+                if architecture == "dmlp":
+                    outs = [run(nets[0], x_f), run(nets[1], x_p)]
+                else:
+                    z_f, z_p = run(nets[0], x_f), run(nets[1], x_p)
+                    outs = [run(nets[2], torch.cat([z_f, z_p])), run(nets[3], torch.cat([z_p, z_f]))]
+                loss = sum(o.float().square().mean() for o in outs)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        float(loss.detach())
+    return timed_fit(loop)
 
 
 def main(
@@ -143,6 +193,12 @@ def main(
     threads: int = typer.Option(1, "--threads", help="torch threads for this project's trainer"),
     reference_threads: int = typer.Option(2, "--reference-threads", help="torch threads for the plain loop"),
     no_reference: bool = typer.Option(False, "--no-reference", help="skip the plain loop"),
+    precision: Optional[List[str]] = typer.Option(None, "--precision",
+                                                  help="fp32 and/or bf16 (default both; bf16 is slow without "
+                                                       "AMX / AVX512-BF16)"),
+    repeats: int = typer.Option(3, "--repeats", help="time each run this many times, round robin; print the best"),
+    random_draws: Optional[List[str]] = typer.Option(None, "--random-draws",
+                                                      help="also time these train.random_draws (e.g. lanes16)"),
 ) -> None:
     params = io.load_params()
     names = list(models or declared(params))
@@ -152,39 +208,66 @@ def main(
     n, f = impulse.shape
     scale = 1024 / epochs
     print(f"data: {source}, n = {n}; epochs per fit = {epochs} (seconds below scaled to 1024 epochs)")
-    print(f"{'model':8} {'run':10} {'threads':>7} {'s/fit':>8} {'cpu s/fit':>9} {'ms/epoch':>9} {'GFLOP/s':>8}")
+    precisions = list(precision or ("fp32", "bf16"))
+    default_masks = params["train"]["random_draws"]
+    masks_runs = [default_masks, *(m for m in random_draws or () if m != default_masks)]
+    bf16 = native_bf16()
+    print(f"cpu: {torch.backends.cpu.get_cpu_capability()}, native bf16 matmuls: {bf16 or 'none (emulated: slow)'}")
+    print(f"{'model':8} {'run':18} {'threads':>7} {'s/fit':>8} {'cpu s/fit':>9} {'ms/epoch':>9} {'GFLOP/s':>8} "
+          f"{'of bare':>7}")
     for name in names:
         architecture = spec(params, name).architecture
         # a binary model's vector over the data's phrases; an SBERT model the table load_data gave (maybe synthetic)
         sbert = spec(params, name).encoding == "sbert"
         vectors = table if sbert else phrase_vectors(params, name, phrases, params["paths"]["phrase_embeddings"])
-        runs: list[tuple[str, int, tuple[float, float]]] = []
         set_threads(threads)
         # every timed fit follows a 2-epoch warm-up fit of the same shapes (allocator, oneDNN kernel selection)
         if architecture not in NEURAL:
             model = build(params, name, vectors)
-            runs.append(("ours", threads, timed_fit(lambda: model.fit(impulse, phrases))))
+            runs = [("ours", threads, timed_fit(lambda: model.fit(impulse, phrases)))]
         else:
-            for precision in ("fp32", "bf16"):
-                build(params, name, vectors, epochs=2, precision=precision).fit(impulse, phrases)
-                model = build(params, name, vectors, epochs=epochs, precision=precision)
-                runs.append((f"ours {precision}", threads, timed_fit(lambda: model.fit(impulse, phrases))))
+            candidates: list[tuple[str, int, Callable[[int], tuple[float, float]]]] = []
+            for precision in precisions:
+                for masks in masks_runs:
+                    def ours(e: int, precision: str = precision, masks: str = masks) -> tuple[float, float]:
+                        model = build(params, name, vectors, epochs=e, precision=precision, random_draws=masks)
+                        return timed_fit(lambda: model.fit(impulse, phrases))
+                    candidates.append((f"ours {precision}" + ("" if masks == default_masks else f" {masks}"),
+                                       threads, ours))
+                shape = (architecture, params[name], f, vectors.dim, n)
+                candidates.append((f"bare {precision}", threads,
+                                   lambda e, precision=precision: bare_fit(*shape, epochs=e, precision=precision)))
             if not no_reference:
-                set_threads(reference_threads)
-                plain_fit(build(params, name, vectors, epochs=2, precision="fp32"), impulse, phrases)
-                model = build(params, name, vectors, epochs=epochs, precision="fp32")
-                runs.append(("plain", reference_threads, plain_fit(model, impulse, phrases)))
+                def plain(e: int) -> tuple[float, float]:
+                    set_threads(reference_threads)
+                    try:
+                        return plain_fit(build(params, name, vectors, epochs=e, precision="fp32"), impulse, phrases)
+                    finally:
+                        set_threads(threads)
+                candidates.append(("plain", reference_threads, plain))
+            for _, _, timed in candidates:
+                timed(2)
+            # round robin, best of --repeats: a slow spell of a shared machine hits every candidate alike
+            best: dict[str, tuple[float, float]] = {}
+            for _ in range(repeats):
+                for label, _, timed in candidates:
+                    result = timed(epochs)
+                    best[label] = min(best.get(label, result), result)
+            runs = [(label, n_threads, best[label]) for label, n_threads, _ in candidates]
+        model = build(params, name, vectors, epochs=1)
+        bare_seconds = {label.split()[1]: seconds for label, _, (seconds, _) in runs if label.startswith("bare")}
         for label, n_threads, (seconds, cpu) in runs:
             if architecture not in NEURAL:
-                print(f"{name:8} {label:10} {n_threads:>7} {seconds:8.2f} {cpu:9.2f} {'-':>9} {'-':>8}")
+                print(f"{name:8} {label:18} {n_threads:>7} {seconds:8.2f} {cpu:9.2f} {'-':>9} {'-':>8}")
                 continue
             per_epoch = seconds / epochs
             gflops = flops_per_epoch(architecture, params[name], f, model.codec.dim, n) / per_epoch / 1e9
+            ratio = f"{bare_seconds[label.split()[1]] / seconds:7.2f}" if label.startswith("ours") else f"{'':7}"
             print(
-                f"{name:8} {label:10} {n_threads:>7} {seconds * scale:8.1f} {cpu * scale:9.1f} "
-                f"{per_epoch * 1e3:9.1f} {gflops:8.1f}"
+                f"{name:8} {label:18} {n_threads:>7} {seconds * scale:8.1f} {cpu * scale:9.1f} "
+                f"{per_epoch * 1e3:9.1f} {gflops:8.1f} {ratio}"
             )
 
 
 if __name__ == "__main__":
-    _cli.run(main, variadic=["--models"])
+    _cli.run(main, variadic=["--models", "--precision", "--random-draws"])

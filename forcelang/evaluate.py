@@ -37,8 +37,10 @@ Results never depend on the number of workers: every split runs with the same to
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
+import inspect
 import json
 import os
 import re
@@ -54,8 +56,8 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, metrics
-from forcelang.models import make_model, spec
-from forcelang.models.training import set_threads
+from forcelang.models import architecture, declared, make_model, spec
+from forcelang.models.training import resolve_precision, set_threads
 from forcelang.phrases import BinaryVector, PhraseTable
 from forcelang.progress import bar
 
@@ -109,7 +111,8 @@ def split_key(
     payload = {
         "binary": binary, "train": split["train"], "test": split["test"], "model": model,
         "architecture": declared.architecture, "encoding": declared.encoding, "params": dict(params[model]),
-        "threads": params["train"]["threads"], "precision": params["train"]["precision"],
+        "threads": params["train"]["threads"], "precision": resolve_precision(params["train"]["precision"]),
+        "random_draws": params["train"]["random_draws"],
         "inputs": dict(sorted(hashes.items())), "seed": seed, "code": code if code is not None else code_hash(),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
@@ -127,6 +130,7 @@ class EvalSummary:
     fitted: list[str] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
     split_means: pd.DataFrame | None = None
+    precision: str = "none"  # what the fits ran in (train.precision resolved here); none: a model with no torch
 
 
 @functools.lru_cache(maxsize=2)
@@ -188,6 +192,7 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     io.write_json(folder / f"{stem}.json", {
         "key": task["key"], "name": split["name"], "held_out": split["held_out"], "model": task["model"],
         "seed": task["seed"], "n_train": len(train), "n_test": len(test), "fit_seconds": round(fit_seconds, 3),
+        "precision": model.params.get("precision") if hasattr(model, "params") else None,  # as resolved here
         "npz_sha256": io.file_sha256(folder / f"{stem}.npz"),
     })
     return {"name": split["name"], "fit_seconds": fit_seconds}
@@ -255,23 +260,67 @@ def resolve_workers(workers: int | str, n_tasks: int) -> int:
     return max(1, min(n, n_tasks))
 
 
-def _run_tasks(tasks: list[dict], *, workers: int, threads: int, desc: str, progress: bool) -> None:
+@dataclass
+class ProtocolProgress:
+    """Where the whole protocol (every setting x model of ``eval.settings`` and ``models``) stands, for the
+    evaluation bar: splits with a checkpoint, splits in all, and the fit seconds the other stages' missing splits
+    will take (each model's mean recorded fit time, one worker). The bar adds this stage's own missing splits."""
+
+    done: int
+    total: int
+    other_seconds: float
+
+    @classmethod
+    def scan(cls, params: Mapping[str, Any], setting: str, model: str) -> "ProtocolProgress":
+        paths, models = params["paths"], list(declared(params))
+        split_counts = {}
+        for s in params["eval"]["settings"]:
+            file = Path(paths["splits"]) / f"{s}.json"
+            split_counts[s] = len(io.read_json(file).get(s, [])) if file.is_file() else 0
+        records = {(s, m): [] for s in split_counts for m in models}
+        for (s, m), found in records.items():
+            for f in (Path(paths["eval"]) / s / m / CHECKPOINTS).glob("*.json"):
+                with contextlib.suppress(OSError, ValueError):
+                    found.append(float(io.read_json(f)["fit_seconds"]))
+        fits = {m: [t for (_, mm), ts in records.items() if mm == m for t in ts] for m in models}
+        known = [t for ts in fits.values() for t in ts]
+        fallback = float(np.mean(known)) if known else 0.0
+        other = sum(max(split_counts[s] - len(ts), 0) * (float(np.mean(fits[m])) if fits[m] else fallback)
+                    for (s, m), ts in records.items() if (s, m) != (setting, model))
+        done = sum(min(len(ts), split_counts[s]) for (s, m), ts in records.items() if (s, m) != (setting, model))
+        return cls(done=done, total=sum(split_counts.values()) * len(models), other_seconds=other)
+
+    def postfix(self, stage_done: int, stage_left: int, stage_mean: float, workers: int) -> str:
+        left = (self.other_seconds + stage_left * stage_mean) / max(workers, 1)
+        return f"protocol {self.done + stage_done}/{self.total} splits, ~{left / 60:.0f} min left"
+
+
+def _run_tasks(tasks: list[dict], *, workers: int, threads: int, desc: str, progress: bool,
+               protocol: ProtocolProgress | None = None) -> None:
     if not tasks:
         return
     n = resolve_workers(workers, len(tasks))
+    seconds: list[float] = []
+
+    def finished(pbar, result: Mapping[str, Any]) -> None:
+        seconds.append(float(result["fit_seconds"]))
+        if protocol is not None:
+            pbar.set_postfix_str(protocol.postfix(len(seconds), len(tasks) - len(seconds), float(np.mean(seconds)), n),
+                                 refresh=False)
+        pbar.update(1)
+
     with bar(total=len(tasks), desc=desc, unit="split", disable=None if progress else True) as pbar:
         if n == 1:
             for task in tasks:
-                fit_and_score(task)
-                pbar.update(1)
+                finished(pbar, fit_and_score(task))
             return
         from joblib import Parallel, delayed, parallel_config
 
         # inner_max_num_threads caps OpenMP/MKL/BLAS threads in each loky worker (env vars set before import).
         with parallel_config(backend="loky", inner_max_num_threads=threads):
             results = Parallel(n_jobs=n, return_as="generator_unordered")(delayed(fit_and_score)(t) for t in tasks)
-            for _ in results:
-                pbar.update(1)
+            for result in results:
+                finished(pbar, result)
 
 
 def evaluate_setting(
@@ -284,8 +333,11 @@ def evaluate_setting(
     out_dir: str | os.PathLike,
     workers: int | str = "auto",
     progress: bool = True,
+    protocol: ProtocolProgress | None = None,
 ) -> EvalSummary:
-    """Evaluate ``model`` (params section ``params[model]``) on ``splits`` of ``setting``; write ``out_dir``."""
+    """Evaluate ``model`` (params section ``params[model]``) on ``splits`` of ``setting``; write ``out_dir``.
+    ``protocol`` (the evaluate stages: :meth:`ProtocolProgress.scan`) adds the whole protocol's splits done and time
+    left to the progress bar."""
     sbert = spec(params, model).encoding == "sbert"
     if not splits:
         raise ValueError(f"splits: setting {setting!r} has no splits")
@@ -309,7 +361,8 @@ def evaluate_setting(
     if len(set(stems)) != len(stems):
         raise ValueError(f"splits: setting {setting!r} has duplicate split names")
 
-    summary = EvalSummary()
+    takes_precision = "precision" in inspect.signature(architecture(spec(params, model).architecture)).parameters
+    summary = EvalSummary(precision=resolve_precision(params["train"]["precision"]) if takes_precision else "none")
     tasks = []
     for i, (split, stem) in enumerate(zip(splits, stems)):
         seed = split_seed(params[model].get("seed", 0), setting, i)  # SVM_KNN has no seed: it draws nothing
@@ -324,7 +377,10 @@ def evaluate_setting(
     for stale in folder.iterdir():
         if stale.name not in keep:
             stale.unlink()
-    _run_tasks(tasks, workers=workers, threads=threads, desc=f"{setting}/{model}", progress=progress)
+    if protocol is not None:
+        protocol.done += len(summary.reused)
+    _run_tasks(tasks, workers=workers, threads=threads, desc=f"{setting}/{model}", progress=progress,
+               protocol=protocol)
     summary.split_means = write_outputs(setting, model, splits=splits, index_path=inputs.index, out_dir=out)
     return summary
 

@@ -42,6 +42,7 @@ AUTHORS_CODE: dict[str, Any] = {
     "DMLP_B.ce_scale": "vector_mean",                # phrase_cross_entropy: -mean(Y log(p + 1e-9))
     "DAE_B.ce_scale": "vector_mean",
     "train.precision": "fp32",
+    "train.random_draws": "torch",                  # nn.Dropout
 }
 
 

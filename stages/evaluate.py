@@ -10,7 +10,7 @@ from pathlib import Path
 import typer
 
 from forcelang import io, tracking
-from forcelang.evaluate import Inputs, evaluate_setting
+from forcelang.evaluate import Inputs, ProtocolProgress, evaluate_setting
 from forcelang.models import spec
 
 
@@ -33,10 +33,11 @@ def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
         summary = evaluate_setting(
             setting, model, splits=splits[setting], params=params, inputs=inputs,
             out_dir=Path(paths["eval"]) / setting / model, workers=params["eval"]["workers"],
+            protocol=ProtocolProgress.scan(params, setting, model),
         )
         log_setting(run, setting, model, summary.split_means, [s["name"] for s in splits[setting]])
         run.set_tags({"setting": setting, "model": model, "splits_fitted": str(len(summary.fitted)),
-                      "splits_reused": str(len(summary.reused))})
+                      "splits_reused": str(len(summary.reused)), "precision": summary.precision})
 
 
 def log_setting(run: tracking.StageRun, setting: str, model: str, split_means, order: list[str]) -> None:

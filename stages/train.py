@@ -39,6 +39,8 @@ def main(model: str = typer.Argument(..., help="a model params.yaml declares und
         if hasattr(translator, "loss_"):  # the neural models' last full-batch training loss
             metrics["final_loss"] = translator.loss_
         run.log_metrics(metrics)
+        if "precision" in translator.params:  # the neural models: train.precision as resolved on this machine
+            run.set_tags({"precision": translator.params["precision"]})
         run.log_artifacts(out, artifact_path=f"models/{model}")
         typer.echo(f"train@{model}: fitted on {len(phrases)} trials -> {out}")
 

@@ -14,7 +14,7 @@ import pytest
 
 from conftest import repo_params
 from forcelang import io, metrics, vocab
-from forcelang.evaluate import Inputs, code_hash, evaluate_setting, split_key, split_seed
+from forcelang.evaluate import Inputs, ProtocolProgress, code_hash, evaluate_setting, split_key, split_seed
 from forcelang.phrases import PhraseTable, metric_words
 from forcelang.splits import make_splits
 
@@ -192,3 +192,31 @@ def test_split_seed_is_the_same_in_another_process_and_distinct():
                            env={"PYTHONHASHSEED": "123"})  # a hash-based seed would change with the hash seed
     assert int(other.stdout) == split_seed(0, "in_distribution", 3)
     assert len({split_seed(0, s, i) for s in ("a", "b") for i in range(10)}) == 20
+
+
+def test_protocol_progress_counts_every_stages_splits_and_estimates_the_rest(data, tmp_path):
+    """The bar's protocol figures: checkpoints of other stages count as done; their missing splits cost their
+    model's mean recorded fit time (or the mean over all models), divided over the workers."""
+    inputs, index = data
+    params = tiny_params()
+    params["paths"] = {**params["paths"], "splits": str(tmp_path / "splits"), "eval": str(tmp_path / "eval")}
+    params["eval"]["settings"] = ["in_distribution", "ood_direction"]
+    params["models"] = {"binary": {"SVM_KNN": "svm_knn", "DMLP_B": "dmlp"}, "sbert": {}}
+    splits = {"in_distribution": make_splits(index, "in_distribution", seed=0,
+                                             options={"seeds": 4, "test_fraction": 0.2}),
+              "ood_direction": make_splits(index, "ood_direction", seed=0, options={"words": "all"})}
+    for setting, found in splits.items():
+        io.write_json(tmp_path / "splits" / f"{setting}.json", {setting: found})
+    assert len(splits["ood_direction"]) == 3
+    for setting, model, seconds in [("in_distribution", "DMLP_B", [10.0, 20.0]), ("ood_direction", "SVM_KNN", [1.0])]:
+        folder = tmp_path / "eval" / setting / model / "checkpoints"
+        folder.mkdir(parents=True)
+        for i, s in enumerate(seconds):
+            io.write_json(folder / f"s{i}.json", {"fit_seconds": s})
+
+    protocol = ProtocolProgress.scan(params, "in_distribution", "SVM_KNN")
+    assert protocol.total == (4 + 3) * 2
+    assert protocol.done == 2 + 1  # DMLP_B in_distribution 2, SVM_KNN ood_direction 1; this stage's own not counted
+    # missing: DMLP_B in_distribution 2 x 15 s, DMLP_B ood_direction 3 x 15 s, SVM_KNN ood_direction 2 x 1 s
+    assert protocol.other_seconds == pytest.approx(2 * 15 + 3 * 15 + 2 * 1)
+    assert protocol.postfix(1, 3, 2.0, 1) == f"protocol 4/14 splits, ~{(77 + 6) / 60:.0f} min left"

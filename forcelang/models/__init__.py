@@ -90,10 +90,14 @@ def phrase_vectors(params: Mapping[str, Any], name: str, data_phrases: Sequence[
     return PhraseTable.from_npz(phrase_table)
 
 
+TRAIN_KEYS = ("precision", "random_draws")  # what a neural model takes from params.yaml's `train`, not its section
+
+
 def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVectors,
                seed: int | None = None) -> Translator:
-    """An unfitted model ``name`` from its params section, ``train.precision`` for the neural ones, and its phrase
-    vectors (:func:`phrase_vectors`). ``seed`` overrides the section's ``seed`` (one seed per evaluation split).
+    """An unfitted model ``name`` from its params section, ``train.precision`` (the model resolves ``auto`` on this
+    machine, :func:`~forcelang.models.training.resolve_precision`) and ``train.random_draws`` for the neural ones,
+    and its phrase vectors (:func:`phrase_vectors`). ``seed`` overrides the section's ``seed`` (one seed per evaluation split).
 
     The section must hold exactly the hyperparameters its architecture takes (``lambda`` is spelled ``lambda_`` in
     Python): a missing or unknown key is a ``ValueError`` naming it.
@@ -108,6 +112,8 @@ def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVe
              if k not in ("self", "name", "phrase_vectors")}
     if "precision" in taken:
         kwargs["precision"] = params["train"]["precision"]
+    if "random_draws" in taken:
+        kwargs["random_draws"] = params["train"]["random_draws"]
     if seed is not None and "seed" in taken:
         kwargs["seed"] = int(seed)
     unknown = sorted(set(kwargs) - set(taken))
@@ -116,7 +122,7 @@ def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVe
         raise ValueError(f"params.yaml section {name} (architecture {model.architecture}): "
                          + "; ".join(s for s in (f"unknown keys {unknown}" if unknown else "",
                                                  f"missing keys {missing}" if missing else "") if s)
-                         + f"; it takes {sorted(k for k in taken if k != 'precision')}")
+                         + f"; it takes {sorted(k for k in taken if k not in TRAIN_KEYS)}")
     return cls(name=name, phrase_vectors=phrase_vectors, **kwargs)
 
 

@@ -37,14 +37,15 @@ DROPOUT_NETS = ("all", "encoders")
 
 class DAENets(nn.Module):
     def __init__(self, force_dim: int, phrase_dim: int, *, hidden: Sequence[int], latent_dim: int, dropout: float,
-                 dropout_nets: str) -> None:
+                 dropout_nets: str, random_draws: str = "torch") -> None:
         super().__init__()
         down, up = [*hidden, latent_dim], [latent_dim, *reversed(hidden)]
         decoder_dropout = dropout if dropout_nets == "all" else 0.0
-        self.force_encoder = training.mlp([force_dim, *down], dropout=dropout)
-        self.force_decoder = training.mlp([*up, force_dim], dropout=decoder_dropout)
-        self.phrase_encoder = training.mlp([phrase_dim, *down], dropout=dropout)
-        self.phrase_decoder = training.mlp([*up, phrase_dim], dropout=decoder_dropout)
+        masks = dict(random_draws=random_draws)
+        self.force_encoder = training.mlp([force_dim, *down], dropout=dropout, **masks)
+        self.force_decoder = training.mlp([*up, force_dim], dropout=decoder_dropout, **masks)
+        self.phrase_encoder = training.mlp([phrase_dim, *down], dropout=dropout, **masks)
+        self.phrase_decoder = training.mlp([*up, phrase_dim], dropout=decoder_dropout, **masks)
 
 
 def info_nce(z_f: torch.Tensor, z_p: torch.Tensor, *, temperature: float) -> torch.Tensor:
@@ -78,7 +79,8 @@ class DAE(base.Translator):
     def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[int], latent_dim: int,
                  dropout: float, dropout_nets: str, epochs: int, lr: float, noise: float, k_r: float, k_z: float,
                  k_t: float, contrastive: str, temperature: float, margin: float, lambda_: float,
-                 margin_sign: float, seed: int, precision: str, ce_scale: str | None = None) -> None:
+                 margin_sign: float, seed: int, precision: str, random_draws: str = "torch",
+                 ce_scale: str | None = None) -> None:
         if contrastive not in CONTRASTIVE:
             raise ValueError(f"{name}.contrastive must be one of {CONTRASTIVE}, got {contrastive!r}")
         if dropout_nets not in DROPOUT_NETS:
@@ -88,13 +90,14 @@ class DAE(base.Translator):
                            dropout_nets=dropout_nets, epochs=int(epochs), lr=float(lr), noise=float(noise),
                            k_r=float(k_r), k_z=float(k_z), k_t=float(k_t), contrastive=contrastive,
                            temperature=float(temperature), margin=float(margin), lambda_=float(lambda_),
-                           margin_sign=float(margin_sign), seed=int(seed), precision=precision, ce_scale=ce_scale)
+                           margin_sign=float(margin_sign), seed=int(seed), precision=training.resolve_precision(precision),
+                           random_draws=random_draws, ce_scale=ce_scale)
         self.codec = phrase_codec(phrase_vectors, ce_scale)
 
     def _nets(self, force_dim: int) -> DAENets:
         p = self.params
         return DAENets(force_dim, self.codec.dim, hidden=p["hidden"], latent_dim=p["latent_dim"],
-                       dropout=p["dropout"], dropout_nets=p["dropout_nets"])
+                       dropout=p["dropout"], dropout_nets=p["dropout_nets"], random_draws=p["random_draws"])
 
     def _contrastive(self, z_f: torch.Tensor, z_p: torch.Tensor) -> torch.Tensor:
         p = self.params
@@ -107,7 +110,7 @@ class DAE(base.Translator):
         ``:n`` reconstruct, rows ``n:`` translate): one GEMM per layer, and each of the 2n rows draws its own dropout
         mask, as the two separate decoder calls of the authors' code do."""
         p, n = self.params, len(x_f)
-        z_f = nets.force_encoder(training.multiplicative_noise(x_f, p["noise"]))
+        z_f = nets.force_encoder(training.multiplicative_noise(x_f, p["noise"], p["random_draws"]))
         z_p = nets.phrase_encoder(x_p)
         out_f = nets.force_decoder(torch.cat([z_f, z_p])).float()  # bf16 autocast outputs back to fp32
         out_p = nets.phrase_decoder(torch.cat([z_p, z_f])).float()

@@ -28,11 +28,12 @@ from forcelang.vocab import Phrase
 
 class DMLPNets(nn.Module):
     def __init__(self, force_dim: int, phrase_dim: int, *, hidden: Sequence[int], activation_force_to_phrase: str,
-                 dropout_force_to_phrase: float, dropout_phrase_to_force: float) -> None:
+                 dropout_force_to_phrase: float, dropout_phrase_to_force: float, random_draws: str = "torch") -> None:
         super().__init__()
         self.force_to_phrase = training.mlp([force_dim, *hidden, phrase_dim], activation=activation_force_to_phrase,
-                                            dropout=dropout_force_to_phrase)
-        self.phrase_to_force = training.mlp([phrase_dim, *hidden, force_dim], dropout=dropout_phrase_to_force)
+                                            dropout=dropout_force_to_phrase, random_draws=random_draws)
+        self.phrase_to_force = training.mlp([phrase_dim, *hidden, force_dim], dropout=dropout_phrase_to_force,
+                                            random_draws=random_draws)
 
 
 class DMLP(base.Translator):
@@ -40,7 +41,8 @@ class DMLP(base.Translator):
 
     def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[int],
                  activation_force_to_phrase: str, dropout_force_to_phrase: float, dropout_phrase_to_force: float,
-                 epochs: int, lr: float, noise: float, seed: int, precision: str, ce_scale: str | None = None) -> None:
+                 epochs: int, lr: float, noise: float, seed: int, precision: str, random_draws: str = "torch",
+                 ce_scale: str | None = None) -> None:
         if activation_force_to_phrase not in training.ACTIVATIONS:
             raise ValueError(f"{name}.activation_force_to_phrase must be one of {', '.join(training.ACTIVATIONS)}, "
                              f"got {activation_force_to_phrase!r}")
@@ -48,7 +50,8 @@ class DMLP(base.Translator):
         self.params = dict(hidden=[int(h) for h in hidden], activation_force_to_phrase=activation_force_to_phrase,
                            dropout_force_to_phrase=float(dropout_force_to_phrase),
                            dropout_phrase_to_force=float(dropout_phrase_to_force), epochs=int(epochs), lr=float(lr),
-                           noise=float(noise), seed=int(seed), precision=precision, ce_scale=ce_scale)
+                           noise=float(noise), seed=int(seed), precision=training.resolve_precision(precision), random_draws=random_draws,
+                           ce_scale=ce_scale)
         self.codec = phrase_codec(phrase_vectors, ce_scale)
 
     def _nets(self, force_dim: int) -> DMLPNets:
@@ -56,10 +59,11 @@ class DMLP(base.Translator):
         return DMLPNets(force_dim, self.codec.dim, hidden=p["hidden"],
                         activation_force_to_phrase=p["activation_force_to_phrase"],
                         dropout_force_to_phrase=p["dropout_force_to_phrase"],
-                        dropout_phrase_to_force=p["dropout_phrase_to_force"])
+                        dropout_phrase_to_force=p["dropout_phrase_to_force"], random_draws=p["random_draws"])
 
     def dmlp_loss(self, nets: DMLPNets, x_f: torch.Tensor, x_p: torch.Tensor, t_p: torch.Tensor) -> torch.Tensor:
-        phrase_out = nets.force_to_phrase(training.multiplicative_noise(x_f, self.params["noise"])).float()
+        p = self.params
+        phrase_out = nets.force_to_phrase(training.multiplicative_noise(x_f, p["noise"], p["random_draws"])).float()
         force_out = nets.phrase_to_force(x_p).float()  # bf16 autocast outputs back to fp32
         return self.codec.error(phrase_out, t_p) + F.mse_loss(force_out, x_f)
 

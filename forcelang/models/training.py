@@ -11,7 +11,9 @@ random number (init, noise, dropout) from torch's generator seeded with the mode
 from __future__ import annotations
 
 import contextlib
+import math
 import os
+import warnings
 from itertools import pairwise
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -23,32 +25,65 @@ from torch import nn
 from forcelang.models import base
 from forcelang.progress import bar
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16")  # what a fit runs in; ``train.precision`` may also say ``auto`` (:func:`resolve_precision`)
+PRECISION_SETTINGS = ("auto", *PRECISIONS)
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "silu": nn.SiLU}
 WEIGHTS_FILE = "weights.safetensors"
 BAR_EVERY = 16  # epochs between progress-bar updates (each reads the loss back, a sync point)
 
 
-def mlp(sizes: Sequence[int], *, activation: str = "relu", dropout: float = 0.0) -> nn.Sequential:
+def lanes16(shape: torch.Size | tuple[int, ...]) -> torch.Tensor:
+    """int16 tensor of ``shape``, uniform over all 65536 values: four lanes of each 64-bit word of torch's seeded
+    generator (one ``random_`` call per tensor; ``bernoulli_`` and ``uniform_`` draw one number per element)."""
+    n = math.prod(shape)
+    words = torch.empty((n + 3) // 4, dtype=torch.int64).random_(-2 ** 63, 2 ** 63 - 1)
+    return words.view(torch.int16)[:n].view(shape)
+
+
+class LaneDropout(nn.Dropout):
+    """``nn.Dropout`` whose masks come from :func:`lanes16`: a unit is kept when its lane is at or above
+    ``round(p * 65536)`` of the 65536 lane values, so the drop probability is ``p`` rounded to 1/65536
+    (0.1 -> 0.1000061). On the AVX2 machine of bench/bench_train.py a 756 x 512 mask takes 1.4 ms against 3.1 ms for
+    ``nn.Dropout``'s ``bernoulli_``, whose draws were 14-17 % of a DAE epoch."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = lanes16(x.shape) >= round(self.p * 65536) - 32768
+        return x * keep * (1.0 / (1.0 - self.p))
+
+
+#: ``train.random_draws``: how dropout masks and noise factors are drawn (both from the model's seeded generator).
+RANDOM_DRAWS: dict[str, type[nn.Dropout]] = {"torch": nn.Dropout, "lanes16": LaneDropout}
+
+
+def mlp(sizes: Sequence[int], *, activation: str = "relu", dropout: float = 0.0,
+        random_draws: str = "torch") -> nn.Sequential:
     """``Linear(sizes[0], sizes[1]) -> activation -> Dropout -> ... -> Linear(sizes[-2], sizes[-1])``: the activation
     and dropout follow every hidden layer, never the output (``nn.Sequential(Linear, ReLU, Dropout, ...)`` as the
-    authors' code)."""
+    authors' code). ``random_draws`` (``train.random_draws``): ``torch`` (``nn.Dropout``) or ``lanes16``
+    (:class:`LaneDropout`)."""
     if activation not in ACTIVATIONS:
         raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {activation!r}")
     if not 0.0 <= float(dropout) < 1.0:
         raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+    if random_draws not in RANDOM_DRAWS:
+        raise ValueError(f"train.random_draws must be one of {', '.join(RANDOM_DRAWS)}, got {random_draws!r}")
     layers: list[nn.Module] = []
     for a, b in pairwise(int(s) for s in sizes):
         layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
         if dropout:
-            layers.append(nn.Dropout(float(dropout)))
+            layers.append(RANDOM_DRAWS[random_draws](float(dropout)))
     return nn.Sequential(*layers[: -2 if dropout else -1])  # the output layer has neither
 
 
-def multiplicative_noise(x: torch.Tensor, level: float) -> torch.Tensor:
-    """``x * U(1 - level, 1 + level)`` element-wise (the force inputs' augmentation, redrawn every epoch)."""
+def multiplicative_noise(x: torch.Tensor, level: float, random_draws: str = "torch") -> torch.Tensor:
+    """``x * U(1 - level, 1 + level)`` element-wise (the force inputs' augmentation, redrawn every epoch);
+    ``random_draws="lanes16"`` takes the factors from :func:`lanes16` (65536 evenly spaced levels)."""
     if level <= 0:
         return x
+    if random_draws == "lanes16":
+        return x * (lanes16(x.shape).to(x.dtype).add_(0.5).mul_(level / 32768.0).add_(1.0))
     return x * torch.empty_like(x).uniform_(1.0 - level, 1.0 + level)
 
 
@@ -58,6 +93,31 @@ def seeded(seed: int) -> Iterator[None]:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         yield
+
+
+def native_bf16() -> str | None:
+    """The CPU feature that runs bfloat16 matmuls natively (``"AMX"``, ``"AVX512-BF16"``), or None: without one,
+    oneDNN emulates bf16 and a bf16 fit is far slower than fp32 (measured on an AVX2-only AMD EPYC: a 378x768 @
+    768x512 matmul at 1.1 GFLOP/s in bf16 against 93 in fp32)."""
+    if torch.cpu._is_amx_tile_supported():
+        return "AMX"
+    if torch.cpu._is_avx512_bf16_supported():
+        return "AVX512-BF16"
+    return None
+
+
+def resolve_precision(setting: str) -> str:
+    """The precision a fit runs in for ``train.precision`` = ``setting``: ``auto`` is bf16 where the CPU has
+    native bf16 matmuls (:func:`native_bf16`), else fp32; ``fp32`` and ``bf16`` are taken as they are."""
+    if setting not in PRECISION_SETTINGS:
+        raise ValueError(f"train.precision must be one of {', '.join(PRECISION_SETTINGS)}, got {setting!r}")
+    if setting == "auto":
+        return "bf16" if native_bf16() else "fp32"
+    if setting == "bf16" and not native_bf16():
+        warnings.warn("train.precision: bf16 on a CPU without AMX or AVX512-BF16: bfloat16 matmuls are emulated "
+                      "here and a fit runs many times slower than in fp32 (train.precision: auto picks fp32 here)",
+                      RuntimeWarning, stacklevel=2)
+    return setting
 
 
 def set_threads(n: int) -> None:

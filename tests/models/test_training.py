@@ -8,7 +8,8 @@ import torch
 
 from conftest import repo_params, synthetic_study
 from forcelang.models import load_model, make_model, save_model
-from forcelang.models.training import fit_full_batch, mlp, multiplicative_noise, seeded, set_threads
+from forcelang.models.training import (LaneDropout, fit_full_batch, mlp, multiplicative_noise, resolve_precision, seeded,
+                                       set_threads)
 from forcelang.phrases import BinaryVector
 
 
@@ -85,3 +86,68 @@ def test_save_load_round_trips_predictions_exactly(name: str, tmp_path) -> None:
     assert np.array_equal(loaded.phrase_to_force(phrases), model.phrase_to_force(phrases))
     assert loaded.force_to_phrase(impulse) == model.force_to_phrase(impulse)
     assert (tmp_path / name / "phrase_table.npz").is_file() == name.endswith("_S")
+
+
+@pytest.mark.parametrize("amx, avx512_bf16, expected", [(True, False, "bf16"), (False, True, "bf16"),
+                                                         (False, False, "fp32")])
+def test_auto_precision_is_bf16_only_where_the_cpu_has_native_bf16(monkeypatch, amx, avx512_bf16,
+                                                                    expected) -> None:
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    assert resolve_precision("auto") == expected
+    assert resolve_precision("fp32") == "fp32"
+    params = repo_params(epochs=1)
+    params["train"]["precision"] = "auto"
+    _, phrases = synthetic_study(repeats=1)
+    model = make_model(params, "DMLP_B", phrase_vectors=BinaryVector.for_data("data_words", phrases))
+    assert model.params["precision"] == expected  # what the fit runs in and what config.json records
+
+
+def test_bf16_without_native_support_warns_and_unknown_precisions_fail(monkeypatch) -> None:
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    with pytest.warns(RuntimeWarning, match="emulated"):
+        assert resolve_precision("bf16") == "bf16"
+    with pytest.raises(ValueError, match="auto, fp32, bf16"):
+        resolve_precision("fp16")
+
+
+def test_lane_dropout_drops_p_of_the_units_and_keeps_the_mean() -> None:
+    x = torch.ones(400, 1000)
+    drop = LaneDropout(0.1).train()
+    with seeded(0):
+        y = drop(x)
+    with seeded(0):
+        assert torch.equal(drop(x), y)  # drawn from torch's seeded generator
+    assert abs((y == 0).float().mean().item() - 0.1) < 0.003
+    assert torch.allclose(y[y != 0], torch.full_like(y[y != 0], 1 / 0.9))
+    assert abs(y.mean().item() - 1.0) < 0.005
+    assert torch.equal(drop.eval()(x), x)  # no dropout when predicting
+    lanes = mlp([8, 16, 4], dropout=0.1, random_draws="lanes16")
+    assert isinstance(lanes[2], LaneDropout)
+    with pytest.raises(ValueError, match="random_draws"):
+        mlp([8, 16, 4], dropout=0.1, random_draws="fast")
+
+
+def test_lane_random_draws_train_the_same_method_on_other_draws() -> None:
+    impulse, phrases = synthetic_study(repeats=2)
+    vectors = BinaryVector.for_data("data_words", phrases)
+    fits = {}
+    for masks in ("torch", "lanes16"):
+        params = repo_params(epochs=40)
+        params["train"]["random_draws"] = masks
+        model = make_model(params, "DAE_B", phrase_vectors=vectors)
+        fits[masks] = model.fit(impulse, phrases)
+        assert model.params["random_draws"] == masks
+    a, b = (fits[m].phrase_to_force(phrases) for m in ("torch", "lanes16"))
+    assert not np.array_equal(a, b)
+    assert abs(fits["torch"].loss_ - fits["lanes16"].loss_) < 0.25 * fits["torch"].loss_
+
+
+def test_lane_noise_is_a_uniform_factor_around_one() -> None:
+    x = torch.full((300, 1000), 2.0)
+    with seeded(1):
+        y = multiplicative_noise(x, 0.05, "lanes16") / 2.0
+    assert 0.95 <= y.min().item() < 0.9502 and 1.0498 < y.max().item() <= 1.05
+    assert abs(y.mean().item() - 1.0) < 1e-3
+    assert abs(y.std().item() - 0.05 / 3 ** 0.5) < 1e-3  # the standard deviation of U(0.95, 1.05)
