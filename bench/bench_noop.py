@@ -62,7 +62,9 @@ def main(
     folder = keep or Path(tempfile.mkdtemp(prefix="forcelang-noop-"))
     folder.mkdir(parents=True, exist_ok=bool(keep is None))
     dvc = str(Path(sys.executable).with_name("dvc"))
-    env = {**os.environ, "FORCELANG_QUIET": "1"}
+    # the stages' `python` and `dvc` are this interpreter's (the venv's) on PATH
+    env = {**os.environ, "FORCELANG_QUIET": "1",
+           "PATH": os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])}
     try:
         copy_project(folder, params)
         start = time.perf_counter()

@@ -5,8 +5,10 @@ are the shipped ones), runs the pipeline's own stages ``ingest -> normalize -> r
 on it in a scratch folder (``params.yaml`` as shipped, tracking off), draws ``--seeds`` in_distribution splits and
 evaluates every declared model on them with ``forcelang.evaluate.evaluate_setting``, as the evaluate stages do.
 Printed per participant count: trials, training rows per split, the seconds of one split's fits (all models, one
-thread each, neural fits scaled from ``--epochs`` to the paper's 1024), each model's share, and the wall seconds
-of the evaluation at ``eval.workers``; then the exponent ``b`` of ``seconds ~ trials^b`` fitted by least squares
+thread each, at the paper's 1024 epochs), each model's share, and the wall seconds of the evaluation at
+``eval.workers`` per split. Each neural model is evaluated at ``--epochs`` and twice that: the difference is the
+cost of the epochs, the rest a fixed cost per fit, and the two give the figure at 1024 epochs (a 2-epoch run before
+them warms the workers, whose first fit also pays for imports and kernel selection); then the exponent ``b`` of ``seconds ~ trials^b`` fitted by least squares
 on the log-log points (full-batch training is linear in the rows, so b ~ 1 while the fits dominate).
 
     python -m bench.bench_scale [--participants 10 20 40] [--seeds 2] [--epochs 64] [--models DAE_S ...]
@@ -61,6 +63,14 @@ def prepare(folder: Path, params: dict, participants: int) -> dict:
     return run
 
 
+def at_full_epochs(timings: dict, epochs: int) -> tuple[float, float]:
+    """(fit seconds, wall seconds) at 1024 epochs from runs at ``epochs`` and ``2 * epochs``: the difference is the
+    cost of ``epochs`` epochs, the rest a fixed cost per fit (model build, a fresh worker's first kernels)."""
+    (fit1, wall1), (fit2, wall2) = timings[epochs], timings[2 * epochs]
+    per_epoch_fit, per_epoch_wall = (fit2 - fit1) / epochs, (wall2 - wall1) / epochs
+    return (fit1 + per_epoch_fit * (FULL_EPOCHS - epochs), wall1 + per_epoch_wall * (FULL_EPOCHS - epochs))
+
+
 def fit_exponent(trials: list[int], seconds: list[float]) -> float:
     """``b`` of ``seconds = a * trials^b``, least squares on the logs."""
     return float(np.polyfit(np.log(trials), np.log(seconds), 1)[0])
@@ -69,7 +79,8 @@ def fit_exponent(trials: list[int], seconds: list[float]) -> float:
 def main(
     participants: Optional[List[int]] = typer.Option(None, "--participants", help="study sizes (default 10 20 40)"),
     seeds: int = typer.Option(2, "--seeds", help="in_distribution splits per study size"),
-    epochs: int = typer.Option(64, "--epochs", help="epochs per neural fit; seconds are scaled to 1024"),
+    epochs: int = typer.Option(64, "--epochs", help="epochs of the shorter neural fit (the longer: twice that); "
+                               "seconds are extrapolated to 1024"),
     models: Optional[List[str]] = typer.Option(None, "--models", help="models to time (default: every declared one)"),
 ) -> None:
     params = io.load_params()
@@ -78,8 +89,8 @@ def main(
         spec(params, name)
     sizes = list(participants or (10, 20, 40))
     workers = resolve_workers(params["eval"]["workers"], seeds)
-    print(f"in_distribution, {seeds} splits per size, {len(names)} models, {epochs} epochs (scaled to {FULL_EPOCHS}), "
-          f"workers={workers}")
+    print(f"in_distribution, {seeds} splits per size, {len(names)} models, {epochs} and {2 * epochs} epochs "
+          f"(extrapolated to {FULL_EPOCHS}), workers={workers}")
     print(f"{'participants':>12} {'trials':>7} {'train':>6} {'fit s/split':>11} {'wall s/split':>12}  per model (s/fit)")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -87,9 +98,6 @@ def main(
             folder = Path(tmp) / f"p{size}"
             folder.mkdir()
             run = prepare(folder, params, size)
-            for name in names:
-                if "epochs" in run[name]:
-                    run[name]["epochs"] = epochs
             paths = {k: folder / v for k, v in run["paths"].items()}
             inputs = Inputs(profiles=paths["profiles"], index=paths["index"], words=paths["word_embeddings"],
                             phrase_table=paths["phrase_embeddings"])
@@ -99,14 +107,20 @@ def main(
                                  options={**ev["in_distribution"], "seeds": seeds})
             per_model, wall = {}, 0.0
             for name in names:
-                out = folder / "eval" / name
-                start = time.perf_counter()
-                evaluate_setting("in_distribution", name, splits=splits, params=run, inputs=inputs, out_dir=out,
-                                 workers=workers)
-                factor = FULL_EPOCHS / epochs if "epochs" in run[name] else 1.0
-                wall += (time.perf_counter() - start) * factor
-                fits = [io.read_json(p)["fit_seconds"] for p in (out / CHECKPOINTS).glob("*.json")]
-                per_model[name] = float(np.mean(fits)) * factor
+                neural = "epochs" in run[name]
+                timings = {}  # epochs -> (mean fit seconds, wall seconds)
+                # a 2-epoch run first warms the workers (imports, first kernels), so both timed runs are warm
+                for e in (2, epochs, 2 * epochs) if neural else (None,):
+                    if neural:
+                        run[name]["epochs"] = e
+                    out = folder / "eval" / f"{name}-{e}"
+                    start = time.perf_counter()
+                    evaluate_setting("in_distribution", name, splits=splits, params=run, inputs=inputs,
+                                     out_dir=out, workers=workers, progress=False)
+                    fits = [io.read_json(p)["fit_seconds"] for p in (out / CHECKPOINTS).glob("*.json")]
+                    timings[e] = (float(np.mean(fits)), time.perf_counter() - start)
+                per_model[name], stage_wall = (at_full_epochs(timings, epochs) if neural else timings[None])
+                wall += stage_wall
             split_seconds = sum(per_model.values())
             rows.append((size, len(index), split_seconds))
             print(f"{size:>12} {len(index):>7} {len(splits[0]['train']):>6} {split_seconds:>11.1f} "

@@ -85,3 +85,13 @@ def test_repro_then_noop_then_only_touched_stages(repo_copy: Path):
     assert (repo_copy / "data/elsewhere/normalized.parquet").is_file()
 
     assert {p: p.read_bytes() for p in (repo_copy / "data" / "raw").rglob("*.csv")} == raw_before
+
+
+def test_dvc_reads_yaml_with_libyaml() -> None:
+    """DVC parses params.yaml once per stage and dvc.lock on every call: with ruamel's pure-Python parser a no-op
+    `dvc repro` of the full protocol took 2.4-3.0 s, with libyaml's (ruamel.yaml.clib) 1.8 s (bench/bench_noop.py)."""
+    from ruamel.yaml import YAML
+    from ruamel.yaml.main import CParser
+
+    assert CParser is not None, "ruamel.yaml.clib is not installed: `pip install -e .` installs it"
+    assert YAML(typ="safe").Parser is CParser
