@@ -41,9 +41,12 @@ repro-improvements: install
 	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
 	$(BIN)/dvc exp run -n improvements $$($(BIN)/forcelang exp-args params/improvements.yaml)
 
+# The README's Performance figures (bench_grid needs a run's data/processed: `dvc repro embed embed_words` first).
 bench: install
-	$(BIN)/python -m bench.bench_train
-	$(BIN)/python -m bench.bench_grid
+	$(BIN)/python -m bench.bench_train --epochs 128 --precision fp32 --random-draws lanes16
+	$(BIN)/python -m bench.bench_grid --seeds 2
+	$(BIN)/python -m bench.bench_scale --participants 10 20 40
+	$(BIN)/python -m bench.bench_noop
 
 mlflow-ui: install
 	$(BIN)/python -m forcelang.tracking_ui --port $(PORT)

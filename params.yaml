@@ -128,7 +128,11 @@ eval:
 translate:
   sigma: 0.45                    # open-vocabulary threshold on SBERT cosine (SPEC §4): commands score >= 0.49, chatter <= 0.38 (MiniLM); >= 0.52, <= 0.20 (mpnet)
   direction_join: and            # open-vocabulary candidates "Move slightly down and forward." (authors' arbitrary_sentence_warpper) | space
-  smooth: 9                      # moving-average window (steps) for force = d(impulse)/dt
+  differentiator: savgol         # force = d(impulse)/dt of a predicted impulse: savgol (Savitzky-Golay derivative, no end
+                                 # spike) | difference (first difference, then a moving average over `smooth` steps)
+  savgol_window: 33              # savgol: steps per local polynomial fit (odd; 33 steps = 0.5 s)
+  savgol_order: 3                # savgol: degree of the local polynomial
+  smooth: 9                      # difference: moving-average window (steps)
 
 tracking:                        # store: MLFLOW_TRACKING_URI, else sqlite <repo>/mlflow.db (UI: make mlflow-ui)
   enabled: true                  # false: stages log nothing and never import mlflow

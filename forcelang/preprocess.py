@@ -6,7 +6,8 @@ sample zeroed and a zero appended at ``T``, linear interpolation to ``N`` instan
 Data flow: ``data/interim/trials.parquet`` -> :func:`normalize` (stage ``normalize``) ->
 ``normalized.parquet`` + ``norm_stats.csv`` -> :func:`profiles` (stage ``resample``) -> ``profiles.npz`` +
 ``index.parquet``. :func:`preprocess_recording` runs the same steps on one new recording (``forcelang describe``)
-and :func:`impulse_to_force` maps a predicted impulse profile back to forces (``forcelang translate``).
+and :func:`impulse_to_force` maps an impulse profile back to forces; :func:`predicted_force` does so for a
+predicted one as ``forcelang translate`` does (a Savitzky-Golay differentiator by default).
 
 Shapes: a trial's raw samples are ``t`` (n,) and ``forces`` (n, 3) in the order fx, fy, fz; a resampled force
 tensor is (3, steps); an impulse profile is the flattened [Jx, Jy, Jz], (3 * steps,).
@@ -14,11 +15,12 @@ tensor is (3, steps); an impulse profile is the flattened [Jx, Jy, Jz], (3 * ste
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 from scipy.ndimage import uniform_filter1d
+from scipy.signal import savgol_filter
 
 from forcelang import vocab
 
@@ -153,6 +155,41 @@ def impulse_to_force(impulse: np.ndarray, *, duration: float, smooth: int = 1) -
     if smooth > 1:
         force = uniform_filter1d(force, size=smooth, axis=-1, mode="nearest")
     return force
+
+
+DIFFERENTIATORS = ("savgol", "difference")
+
+
+def savgol_force(impulse: np.ndarray, *, duration: float, window: int, order: int) -> np.ndarray:
+    """Forces (..., 3, steps) of flattened impulse profiles (..., 3 * steps) by a Savitzky-Golay differentiator: at
+    each step the derivative of the degree-``order`` polynomial fitted by least squares to the ``window`` steps
+    around it (``scipy.signal.savgol_filter(deriv=1)``), with ``J(0) = 0`` as the sample before the first step.
+    Near the ends it differentiates the polynomial of the first / last full window (``mode="interp"``), so a
+    predicted impulse's last steps do not make a spike, as a first difference there does."""
+    impulse = np.asarray(impulse, dtype=float)
+    if impulse.shape[-1] % 3:
+        raise ValueError(f"impulse profiles must have 3 * steps values, got {impulse.shape[-1]}")
+    steps = impulse.shape[-1] // 3
+    if window % 2 == 0 or not order < window <= steps + 1:
+        raise ValueError(f"translate.savgol_window must be odd, above translate.savgol_order ({order}) and at most "
+                         f"{steps + 1} (the steps and J(0)), got {window}")
+    j = impulse.reshape(*impulse.shape[:-1], 3, steps)
+    j = np.concatenate([np.zeros((*j.shape[:-1], 1)), j], axis=-1)
+    force = savgol_filter(j, window, order, deriv=1, delta=duration / steps, axis=-1, mode="interp")
+    return force[..., 1:]
+
+
+def predicted_force(impulse: np.ndarray, *, duration: float, options: Mapping[str, Any]) -> np.ndarray:
+    """The force curve (..., 3, steps) of a predicted impulse as ``translate`` (params section ``options``) makes
+    it: ``differentiator: savgol`` (:func:`savgol_force` with ``savgol_window``, ``savgol_order``) or
+    ``difference`` (:func:`impulse_to_force` smoothed over ``smooth`` steps)."""
+    method = options["differentiator"]
+    if method == "savgol":
+        return savgol_force(impulse, duration=duration, window=int(options["savgol_window"]),
+                            order=int(options["savgol_order"]))
+    if method == "difference":
+        return impulse_to_force(impulse, duration=duration, smooth=int(options["smooth"]))
+    raise ValueError(f"translate.differentiator must be one of {', '.join(DIFFERENTIATORS)}, got {method!r}")
 
 
 def preprocess_recording(

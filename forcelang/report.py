@@ -33,7 +33,7 @@ import pandas as pd
 
 from forcelang import faithful, io, roundtrip, vocab
 from forcelang.metrics import LOWER_IS_BETTER, METRICS
-from forcelang.preprocess import impulse_to_force
+from forcelang.preprocess import impulse_to_force, predicted_force
 from forcelang.splits import HELD_OUT
 
 EXAMPLES_PER_SETTING = 3
@@ -145,16 +145,25 @@ def held_out_table(results: pd.DataFrame, setting: str, metric: str, models: Seq
     return table
 
 
+def differentiation(options: Mapping[str, Any]) -> str:
+    """How a predicted force curve was made, for a figure title."""
+    if options["differentiator"] == "savgol":
+        return f"Savitzky-Golay derivative, {options['savgol_window']} steps, degree {options['savgol_order']}"
+    return f"first difference, smoothed over {options['smooth']} steps"
+
+
 def examples(
     setting: str, eval_dir: Path, models: Sequence[str], *, profiles: Mapping[str, np.ndarray], index: pd.DataFrame,
-    path: Path, smooth: int = 1,
+    path: Path, force_options: Mapping[str, Any] | None = None,
 ) -> pd.DataFrame:
     """Draw ``figures/examples_<setting>.png``; return its table of predicted phrases (rows of ``examples.csv``).
 
-    Forces are the derivative of the impulses (:func:`forcelang.preprocess.impulse_to_force`); the predictions are
-    smoothed over ``smooth`` steps as ``forcelang translate`` does (a first difference amplifies the step-to-step
-    jitter of a predicted impulse), the reference is drawn as measured.
+    Forces are the derivative of the impulses: the reference's first difference, drawn as measured
+    (:func:`forcelang.preprocess.impulse_to_force`), and the predictions' as ``forcelang translate`` makes them
+    (:func:`forcelang.preprocess.predicted_force` with ``force_options``, the params' ``translate`` section; default
+    a plain first difference).
     """
+    options = force_options or {"differentiator": "difference", "smooth": 1}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -188,7 +197,8 @@ def examples(
                           "FDAcc": float(scored["FDAcc"])})
         for c, (name, label, impulse) in enumerate(curves):
             ax = axes[r, c]
-            force = impulse_to_force(impulse, duration=duration, smooth=1 if c == 0 else smooth)
+            force = (impulse_to_force(impulse, duration=duration) if c == 0
+                     else predicted_force(impulse, duration=duration, options=options))
             for (axis, colour), f in zip(vocab.AXIS_COLOURS.items(), force):
                 ax.plot(t, f, color=colour, lw=1, label=axis)
             ax.set_title(f"{name}\n{label}", fontsize=7)
@@ -197,8 +207,8 @@ def examples(
     for ax in axes[-1]:
         ax.set_xlabel("t [s]", fontsize=7)
     axes[0, 0].legend(fontsize=6, loc="upper right")
-    fig.suptitle(f"{setting}, split {split}: reference vs phrase->force of the true phrase (smoothed over {smooth} "
-                 "steps); titles: force->phrase",
+    fig.suptitle(f"{setting}, split {split}: reference vs phrase->force of the true phrase ({differentiation(options)}"
+                 "); titles: force->phrase",
                  fontsize=8)
     fig.tight_layout()
     with io.atomic_path(path) as tmp:
@@ -283,7 +293,7 @@ def write_report(
     out_dir: str | os.PathLike,
     settings: Sequence[str],
     models: Sequence[str],
-    smooth: int = 1,
+    force_options: Mapping[str, Any] | None = None,
     params: Mapping[str, Any] | None = None,
     encoders: Mapping[str, str] | None = None,
     roundtrip_path: str | os.PathLike | None = None,
@@ -314,7 +324,7 @@ def write_report(
                         title=f"{setting}: {metric}", ylabel=HELD_OUT[setting])
         names.append(f"examples_{setting}.png")
         example_tables.append(examples(setting, eval_dir, models, profiles=profiles, index=index,
-                                       path=fig_dir / names[-1], smooth=smooth))
+                                       path=fig_dir / names[-1], force_options=force_options))
         figures[setting] = [f"figures/{n}" for n in names]
         expected.update(names)
     for stale in fig_dir.iterdir():  # figures of settings no longer run

@@ -44,7 +44,7 @@ import pandas as pd
 from forcelang import io, sbert
 from forcelang.models import Translator, load_model
 from forcelang.phrases import PhraseTable, open_vocabulary
-from forcelang.preprocess import impulse_to_force, participant_scales, preprocess_recording, resample_trial
+from forcelang.preprocess import participant_scales, predicted_force, preprocess_recording, resample_trial
 from forcelang.rawdata import Problem, RawDataError, read_forces
 from forcelang.schemas import FORCES_COLUMNS, SAMPLE_COLUMNS
 from forcelang.vocab import AXIS_COLOURS, Phrase, phrase_label
@@ -195,8 +195,7 @@ class ForceLanguage:
         if asked:
             impulse[asked] = self.translator.phrase_to_force([phrases[i] for i in asked])
         impulse *= self.reference_scale
-        smooth = int(self.params["translate"]["smooth"])
-        force = impulse_to_force(impulse, duration=self.duration, smooth=smooth)
+        force = predicted_force(impulse, duration=self.duration, options=self.params["translate"])
         return force.transpose(0, 2, 1), impulse.reshape(len(phrases), 3, self.steps).transpose(0, 2, 1)
 
     def translate_many(self, texts: Sequence[str]) -> list[TranslationResult]:

@@ -26,7 +26,7 @@ def main() -> None:
             out_dir=paths["report"],
             settings=params["eval"]["settings"],
             models=list(declared(params)),
-            smooth=int(params["translate"]["smooth"]),
+            force_options=params["translate"],
             params=params,
             encoders=encoders,
             roundtrip_path=paths["roundtrip"],

@@ -14,9 +14,11 @@ from forcelang.preprocess import (
     integrate,
     normalize,
     participant_scales,
+    predicted_force,
     preprocess_recording,
     profiles,
     resample_trial,
+    savgol_force,
 )
 
 
@@ -125,6 +127,40 @@ def test_impulse_to_force_smooths_with_centred_average():
     np.testing.assert_allclose(out[0], [0, 0, 0, 1, 1, 1, 0, 0, 0], atol=1e-12)
     with pytest.raises(ValueError, match="odd"):
         impulse_to_force(impulse, duration=9.0, smooth=4)
+
+
+def test_savgol_force_is_exact_on_smooth_impulses_and_has_no_end_spike():
+    t = np.linspace(4.0 / 256, 4.0, 256)
+    cubic = np.stack([t ** 3 - t, 0.5 * t ** 2, 0.0 * t])  # J(0) = 0: the prepended sample fits the polynomial
+    force = savgol_force(cubic.reshape(-1), duration=4.0, window=33, order=3)
+    np.testing.assert_allclose(force, np.stack([3 * t ** 2 - 1, t, 0 * t]), atol=1e-8)  # the ends included
+
+    # a push that has ended, predicted with jitter and a last step off by 0.05 N·s (what a network gives)
+    pulse = np.where(t < 2.0, np.sin(np.pi * t / 2.0) ** 2, 0.0)
+    impulse = np.stack([integrate(pulse[None], duration=4.0)[0]] * 3)
+    noisy = impulse + np.random.default_rng(0).normal(scale=0.002, size=impulse.shape)
+    noisy[:, -1] += 0.05
+    difference = impulse_to_force(noisy.reshape(-1), duration=4.0, smooth=9)
+    smoothed = savgol_force(noisy.reshape(-1), duration=4.0, window=33, order=3)
+    assert np.abs(difference[0, -1]) > 0.3  # the first difference turns the last step into a spike
+    assert np.abs(smoothed[0, -1]) < 0.3 and np.abs(smoothed[0, -60:-20]).max() < 0.05  # at rest until the end
+    assert np.abs(np.diff(smoothed[0])).mean() < 0.5 * np.abs(np.diff(difference[0])).mean()
+    assert smoothed[0].max() == pytest.approx(1.0, abs=0.1)  # the peak of the push survives
+
+
+def test_predicted_force_follows_the_translate_params():
+    impulse = integrate(np.random.default_rng(1).normal(size=(3, 64)), duration=4.0).reshape(-1)
+    savgol = {"differentiator": "savgol", "savgol_window": 9, "savgol_order": 2, "smooth": 3}
+    np.testing.assert_array_equal(predicted_force(impulse, duration=4.0, options=savgol),
+                                  savgol_force(impulse, duration=4.0, window=9, order=2))
+    difference = {**savgol, "differentiator": "difference"}
+    np.testing.assert_array_equal(predicted_force(impulse, duration=4.0, options=difference),
+                                  impulse_to_force(impulse, duration=4.0, smooth=3))
+    with pytest.raises(ValueError, match="differentiator"):
+        predicted_force(impulse, duration=4.0, options={**savgol, "differentiator": "spline"})
+    for window in (8, 2, 99):  # even, not above the degree, longer than the profile
+        with pytest.raises(ValueError, match="savgol_window"):
+            savgol_force(impulse, duration=4.0, window=window, order=2)
 
 
 # ---- normalization -------------------------------------------------------------------------------------------

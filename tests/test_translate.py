@@ -230,3 +230,21 @@ def test_describe_names_the_trial_of_a_raw_forces_csv_without_force(project, tmp
     # the validator's plausibility check names it first: file, row, trial, what was expected
     [line] = result.stderr.splitlines()
     assert line.startswith(f"error: {path}, row ") and f"no force recorded in phrase_to_force trial {trial}" in line
+
+
+def test_force_curve_is_the_configured_derivative_of_the_predicted_impulse(project):
+    from forcelang.preprocess import predicted_force
+
+    fl = ForceLanguage.load(project / "models", "DAE_S")
+    assert fl.params["translate"]["differentiator"] == "savgol"  # the shipped default
+    result = fl.translate("move left")
+    impulse = result.impulse.T.reshape(1, -1)
+    for differentiator in ("savgol", "difference"):
+        options = {**fl.params["translate"], "differentiator": differentiator}
+        expected = predicted_force(impulse, duration=4.0, options=options)[0].T
+        fl.params["translate"]["differentiator"] = differentiator
+        np.testing.assert_allclose(fl.translate("move left").force, expected, atol=1e-9)
+    fl.params["translate"]["differentiator"] = "savgol"
+    jump = np.abs(np.diff(result.force, axis=0)).mean()
+    fl.params["translate"]["differentiator"] = "difference"
+    assert jump < np.abs(np.diff(fl.translate("move left").force, axis=0)).mean()  # smoother than before
