@@ -36,6 +36,7 @@ import socket
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
@@ -44,6 +45,7 @@ HOST_TAG, PID_TAG = "forcelang.host", "forcelang.pid"  # the process that runs t
 STORE_FILE, ARTIFACTS_DIR = "mlflow.db", "mlartifacts"
 # Fail fast against an unreachable server instead of MLflow's 7 retries and 120 s timeouts; a user's values win.
 HTTP_ENV_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "15"}
+DIGEST_CHARS = 16  # of the data fingerprint, as the MLflow dataset's digest (the store keeps at most 36)
 SQLITE_TIMEOUT_S = 30  # busy timeout of the default store, so a reader (the UI) never makes a stage hit a lock
 
 
@@ -168,15 +170,20 @@ class StageRun:
 
 
 @contextlib.contextmanager
-def stage_run(stage: str, params: Mapping[str, Any], *, keys: list[str] | None = None) -> Iterator[StageRun]:
+def stage_run(stage: str, params: Mapping[str, Any], *, keys: list[str] | None = None,
+              dataset: str | None = None) -> Iterator[StageRun]:
     """Run ``stage`` (named ``DVC_STAGE`` when DVC runs it) as a child of its pipeline run (see Grouping), which is
-    RUNNING meanwhile, then FINISHED, KILLED or FAILED as the stage ended (FAILED for good once a stage of it did)."""
+    RUNNING meanwhile, then FINISHED, KILLED or FAILED as the stage ended (FAILED for good once a stage of it did).
+    ``dataset`` (``"training"``, ``"evaluation"``): log the raw data as the run's input dataset in that context, as
+    the pipeline run logs it (context ``"pipeline"``)."""
     config = dict(params.get("tracking") or {})  # params.yaml holds every key: no defaults here
     if set(config) != {"enabled", "experiment", "on_error"} or config["on_error"] not in ("warn", "fail"):
         raise ValueError(f"params.yaml tracking: expected enabled, experiment and on_error (warn|fail), got {config}")
     store, stage, stage_params = _Store(config), os.environ.get("DVC_STAGE") or stage, select_params(params, keys)
-    parent_id, ended = store.call(_open_parent, config["experiment"], params, stage) or (None, None)
+    parent_id, ended, data = store.call(_open_parent, config["experiment"], params, stage) or (None, None, None)
     run_id = store.call(_start_run, stage, {KIND_TAG: "stage", "dvc.stage": stage}, stage_params, parent_id)
+    if dataset and data is not None:
+        store.call(lambda mlflow: mlflow.log_input(data, context=dataset))
     with _sigterm_raises(), _ending(store, keep=ended), _ending(store):
         yield StageRun(store, run_id, parent_id, stage)
     if store.error and config["on_error"] == "fail":
@@ -217,9 +224,33 @@ def _alive(pid: int) -> bool:
     return pid > 0
 
 
-def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage: str) -> tuple[str, str | None]:
+def raw_dataset(raw_dir: Path, fingerprint: Mapping[str, Any]) -> Any:
+    """The raw data as an MLflow dataset (the UI's Dataset column): named after the folder and its participant
+    count, the folder as source, the data fingerprint as digest, and the participants' ``trials.csv`` rows (with a
+    ``participant`` column) as its schema and profile. None when a trials.csv does not read (ingest reports it)."""
+    import pandas as pd
+    from mlflow.data.pandas_dataset import from_pandas
+
+    from forcelang.rawdata.validation import TRIALS
+
+    participants = list(fingerprint["participants"])
+    try:
+        frames = [pd.read_csv(raw_dir / p / TRIALS, dtype=str, keep_default_na=False).assign(participant=p)
+                  for p in participants if (raw_dir / p / TRIALS).is_file()]
+    except (OSError, ValueError):
+        return None
+    table = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame({"participant": []})
+    with warnings.catch_warnings():  # MLflow registers its local-file source twice and warns that a path fits both
+        warnings.filterwarnings("ignore", message="The specified dataset source can be interpreted in multiple ways")
+        return from_pandas(table, source=str(raw_dir.resolve()), digest=str(fingerprint["sha256"])[:DIGEST_CHARS],
+                           name=f"{raw_dir.name} ({len(participants)} participants)")
+
+
+def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any],
+                 stage: str) -> tuple[str, str | None, Any]:
     """Make the pipeline run active: the newest with this configuration's key that holds no run of ``stage`` yet,
-    or a new one with all params and the ``data.*`` tags. Returns its id and its status if FAILED or KILLED."""
+    or a new one with all params, the ``data.*`` tags and the raw data as its input dataset. Returns its id, its
+    status if FAILED or KILLED, and the dataset (None without a raw folder)."""
     from mlflow.tracking.context.registry import resolve_tags
     for name, value in HTTP_ENV_DEFAULTS.items():
         os.environ.setdefault(name, value)
@@ -232,9 +263,11 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage:
     _end_orphans(mlflow)
     exp_name, raw_dir = os.environ.get("DVC_EXP_NAME"), (params.get("data") or {}).get("raw_dir")
     tags = {KIND_TAG: "pipeline", **({"dvc.exp_name": exp_name} if exp_name else {})}
+    data = None
     if raw_dir and Path(raw_dir).is_dir():
         from forcelang.rawdata import data_fingerprint
         found = data_fingerprint(Path(raw_dir))
+        data = raw_dataset(Path(raw_dir), found)
         tags.update({"data.fingerprint": str(found["sha256"]), "data.n_participants": str(len(found["participants"])),
                      "data.participants": ",".join(map(str, found["participants"]))})
     # the key: these tags, the params and the git commit that start_run will record (mlflow.source.git.commit)
@@ -246,11 +279,13 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage:
                                        f"tags.`dvc.stage` = '{stage}'", max_results=1, output_format="list"):
         run_id = mlflow.start_run(run_id=runs[0].info.run_id).info.run_id
         mlflow.set_tags(_owner())  # this process runs the pipeline run now
-        return run_id, runs[0].info.status if runs[0].info.status in ("FAILED", "KILLED") else None
+        return run_id, runs[0].info.status if runs[0].info.status in ("FAILED", "KILLED") else None, data
     run = mlflow.start_run(run_name=exp_name or f"pipeline {time.strftime('%Y-%m-%d %H:%M:%S')}",
                            tags={**tags, **_owner()})
     mlflow.log_params(flatten_params(params))
-    return run.info.run_id, False
+    if data is not None:
+        mlflow.log_input(data, context="pipeline")
+    return run.info.run_id, False, data
 
 
 def _start_run(mlflow: Any, name: str, tags: dict[str, str], params: Mapping[str, str], parent_id: str) -> str:

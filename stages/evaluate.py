@@ -29,7 +29,8 @@ def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
         words=Path(paths["word_embeddings"]),
         phrase_table=Path(paths["phrase_embeddings"]) if spec(params, model).encoding == "sbert" else None,
     )
-    with tracking.stage_run(f"evaluate@{setting}-{model}", params, keys=[model, "train", "binary"]) as run:
+    with tracking.stage_run(f"evaluate@{setting}-{model}", params, keys=[model, "train", "binary"],
+                            dataset="evaluation") as run:
         summary = evaluate_setting(
             setting, model, splits=splits[setting], params=params, inputs=inputs,
             out_dir=Path(paths["eval"]) / setting / model, workers=params["eval"]["workers"],

@@ -25,7 +25,7 @@ def main(model: str = typer.Argument(..., help="a model params.yaml declares und
     paths = params["paths"]
     spec(params, model)  # an undeclared model is named before anything runs
     set_threads(int(params["train"]["threads"]))
-    with stage_run(f"train@{model}", params, keys=[model, "train", "binary"]) as run:
+    with stage_run(f"train@{model}", params, keys=[model, "train", "binary"], dataset="training") as run:
         impulse = io.load_npz(paths["profiles"])["impulse"]
         index = pd.read_parquet(paths["index"], columns=["modifier", "direction"])
         if len(index) != len(impulse):

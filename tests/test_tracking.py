@@ -6,6 +6,7 @@ subprocess; the end-to-end test runs a real ``dvc repro`` on a two-stage repo of
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 import signal
@@ -444,3 +445,37 @@ def test_dvc_repro_logs_one_parent_per_configuration_with_a_run_per_executed_sta
     assert third.data.tags[tracking.CONFIG_TAG] == new_parent.data.tags[tracking.CONFIG_TAG]
     assert {r.info.run_name for r in of_kind(newest, "stage")} == {"first", "second"}
     assert all(r.data.tags["mlflow.parentRunId"] == third.info.run_id for r in of_kind(newest, "stage"))
+
+
+def test_the_pipeline_and_the_train_and_evaluate_runs_log_the_raw_data_as_their_dataset(local_store, tmp_path):
+    """The UI's Dataset column: name, digest (the data fingerprint), source (the raw folder) and the trials'
+    schema, on the pipeline run (context pipeline) and on the stages that fit (training, evaluation); another raw
+    folder is another dataset."""
+    params = yaml.safe_load(Path("params.yaml").read_text())
+    for stage, context in (("ingest", None), ("train@M", "training"), ("evaluate@S-M", "evaluation")):
+        with stage_run(stage, params, keys=["MODEL"], dataset=context) as run:
+            run.log_metrics({"count": 1})
+    add_participant(tmp_path, "p02")
+    with stage_run("train@M", params, keys=["MODEL"], dataset="training"):
+        pass
+
+    client = client_for(local_store)
+    runs = all_runs(local_store)
+    first, second = sorted(of_kind(runs, "pipeline"), key=lambda r: r.info.start_time)
+    fingerprint = first.data.tags["data.fingerprint"]
+
+    def inputs(run) -> list[tuple[str, str, str, str]]:
+        found = client.get_run(run.info.run_id).inputs.dataset_inputs
+        return [(d.dataset.name, d.dataset.digest, d.dataset.source, {t.key: t.value for t in d.tags}.get(
+            "mlflow.data.context", "")) for d in found]
+
+    source = json.dumps({"uri": str((tmp_path / "data" / "raw").resolve())})
+    assert inputs(first) == [("raw (2 participants)", fingerprint[:16], source, "pipeline")]
+    by_name = {r.info.run_name: r for r in runs if r.data.tags.get("mlflow.parentRunId") == first.info.run_id}
+    assert inputs(by_name["ingest"]) == []
+    assert inputs(by_name["train@M"]) == [("raw (2 participants)", fingerprint[:16], source, "training")]
+    assert inputs(by_name["evaluate@S-M"])[0][3] == "evaluation"
+    schema = json.loads(client.get_run(first.info.run_id).inputs.dataset_inputs[0].dataset.schema)
+    assert [c["name"] for c in schema["mlflow_colspec"]] == ["trial", "phrase", "participant"]
+    [(name, digest, _, _)] = inputs(second)
+    assert name == "raw (3 participants)" and digest == second.data.tags["data.fingerprint"][:16] != fingerprint[:16]
