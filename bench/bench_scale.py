@@ -8,8 +8,9 @@ Printed per participant count: trials, training rows per split, the seconds of o
 thread each, at the paper's 1024 epochs), each model's share, and the wall seconds of the evaluation at
 ``eval.workers`` per split. Each neural model is evaluated at ``--epochs`` and twice that: the difference is the
 cost of the epochs, the rest a fixed cost per fit, and the two give the figure at 1024 epochs (a 2-epoch run before
-them warms the workers, whose first fit also pays for imports and kernel selection); then the exponent ``b`` of ``seconds ~ trials^b`` fitted by least squares
-on the log-log points (full-batch training is linear in the rows, so b ~ 1 while the fits dominate).
+them warms the workers, whose first fit also pays for imports and kernel selection); then the exponent ``b`` of
+``seconds ~ trials^b`` fitted by least squares on the log-log points (full-batch training is linear in the rows,
+so b ~ 1 while the fits dominate).
 
     python -m bench.bench_scale [--participants 10 20 40] [--seeds 2] [--epochs 64] [--models DAE_S ...]
 """
@@ -91,7 +92,8 @@ def main(
     workers = resolve_workers(params["eval"]["workers"], seeds)
     print(f"in_distribution, {seeds} splits per size, {len(names)} models, {epochs} and {2 * epochs} epochs "
           f"(extrapolated to {FULL_EPOCHS}), workers={workers}")
-    print(f"{'participants':>12} {'trials':>7} {'train':>6} {'fit s/split':>11} {'wall s/split':>12}  per model (s/fit)")
+    print(f"{'participants':>12} {'trials':>7} {'train':>6} {'fit s/split':>11} {'wall s/split':>12}  "
+          "per model (s/fit)")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:

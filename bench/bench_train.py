@@ -31,9 +31,10 @@ forward pass in an autocast context (enabled for bf16 only).
 
 FLOPs are counted from the layer sizes only: ``2 * in * out`` per sample per linear layer forward, times 3 for
 forward + backward (nothing subtracted, e.g. for the first layer's unneeded input gradient); the DAE decoders run on
-``2n`` rows (reconstruction + translation), the encoders on ``n``. Every run is timed ``--repeats`` times, round robin over the runs of a model, and the best is printed (a slow spell
-of a shared machine then hits every run alike). GFLOP/s use wall time; ``cpu s/fit`` is the
-process CPU time (all threads), steadier than wall time on a shared machine. Timings on a shared machine are noisy.
+``2n`` rows (reconstruction + translation), the encoders on ``n``. Every run is timed ``--repeats`` times, round
+robin over the runs of a model, and the best is printed (a slow spell of a shared machine then hits every run
+alike). GFLOP/s use wall time; ``cpu s/fit`` is the process CPU time (all threads), steadier than wall time on a
+shared machine. Timings on a shared machine are noisy.
 """
 
 from __future__ import annotations

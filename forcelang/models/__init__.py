@@ -97,7 +97,8 @@ def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVe
                seed: int | None = None) -> Translator:
     """An unfitted model ``name`` from its params section, ``train.precision`` (the model resolves ``auto`` on this
     machine, :func:`~forcelang.models.training.resolve_precision`) and ``train.random_draws`` for the neural ones,
-    and its phrase vectors (:func:`phrase_vectors`). ``seed`` overrides the section's ``seed`` (one seed per evaluation split).
+    and its phrase vectors (:func:`phrase_vectors`). ``seed`` overrides the section's ``seed`` (one seed per
+    evaluation split).
 
     The section must hold exactly the hyperparameters its architecture takes (``lambda`` is spelled ``lambda_`` in
     Python): a missing or unknown key is a ``ValueError`` naming it.
@@ -110,10 +111,7 @@ def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVe
     kwargs = {("lambda_" if k == "lambda" else k): v for k, v in params[name].items()}
     taken = {k: p for k, p in inspect.signature(cls.__init__).parameters.items()
              if k not in ("self", "name", "phrase_vectors")}
-    if "precision" in taken:
-        kwargs["precision"] = params["train"]["precision"]
-    if "random_draws" in taken:
-        kwargs["random_draws"] = params["train"]["random_draws"]
+    kwargs.update({key: params["train"][key] for key in TRAIN_KEYS if key in taken})
     if seed is not None and "seed" in taken:
         kwargs["seed"] = int(seed)
     unknown = sorted(set(kwargs) - set(taken))

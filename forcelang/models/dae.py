@@ -90,8 +90,9 @@ class DAE(base.Translator):
                            dropout_nets=dropout_nets, epochs=int(epochs), lr=float(lr), noise=float(noise),
                            k_r=float(k_r), k_z=float(k_z), k_t=float(k_t), contrastive=contrastive,
                            temperature=float(temperature), margin=float(margin), lambda_=float(lambda_),
-                           margin_sign=float(margin_sign), seed=int(seed), precision=training.resolve_precision(precision),
-                           random_draws=random_draws, ce_scale=ce_scale)
+                           margin_sign=float(margin_sign), seed=int(seed),
+                           precision=training.resolve_precision(precision), random_draws=random_draws,
+                           ce_scale=ce_scale)
         self.codec = phrase_codec(phrase_vectors, ce_scale)
 
     def _nets(self, force_dim: int) -> DAENets:

@@ -50,8 +50,8 @@ class DMLP(base.Translator):
         self.params = dict(hidden=[int(h) for h in hidden], activation_force_to_phrase=activation_force_to_phrase,
                            dropout_force_to_phrase=float(dropout_force_to_phrase),
                            dropout_phrase_to_force=float(dropout_phrase_to_force), epochs=int(epochs), lr=float(lr),
-                           noise=float(noise), seed=int(seed), precision=training.resolve_precision(precision), random_draws=random_draws,
-                           ce_scale=ce_scale)
+                           noise=float(noise), seed=int(seed), precision=training.resolve_precision(precision),
+                           random_draws=random_draws, ce_scale=ce_scale)
         self.codec = phrase_codec(phrase_vectors, ce_scale)
 
     def _nets(self, force_dim: int) -> DMLPNets:

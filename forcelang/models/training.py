@@ -25,7 +25,7 @@ from torch import nn
 from forcelang.models import base
 from forcelang.progress import bar
 
-PRECISIONS = ("fp32", "bf16")  # what a fit runs in; ``train.precision`` may also say ``auto`` (:func:`resolve_precision`)
+PRECISIONS = ("fp32", "bf16")  # what a fit runs in; train.precision may also say auto (resolve_precision)
 PRECISION_SETTINGS = ("auto", *PRECISIONS)
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "silu": nn.SiLU}
 WEIGHTS_FILE = "weights.safetensors"

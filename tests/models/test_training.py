@@ -8,8 +8,8 @@ import torch
 
 from conftest import repo_params, synthetic_study
 from forcelang.models import load_model, make_model, save_model
-from forcelang.models.training import (LaneDropout, fit_full_batch, mlp, multiplicative_noise, resolve_precision, seeded,
-                                       set_threads)
+from forcelang.models.training import (LaneDropout, fit_full_batch, mlp, multiplicative_noise, resolve_precision,
+                                       seeded, set_threads)
 from forcelang.phrases import BinaryVector
 
 
