@@ -255,14 +255,13 @@ def main(
                     result = timed(epochs)
                     best[label] = min(best.get(label, result), result)
             runs = [(label, n_threads, best[label]) for label, n_threads, _ in candidates]
-        model = build(params, name, vectors, epochs=1)
         bare_seconds = {label.split()[1]: seconds for label, _, (seconds, _) in runs if label.startswith("bare")}
         for label, n_threads, (seconds, cpu) in runs:
             if architecture not in NEURAL:
                 print(f"{name:8} {label:18} {n_threads:>7} {seconds:8.2f} {cpu:9.2f} {'-':>9} {'-':>8}")
                 continue
             per_epoch = seconds / epochs
-            gflops = flops_per_epoch(architecture, params[name], f, model.codec.dim, n) / per_epoch / 1e9
+            gflops = flops_per_epoch(architecture, params[name], f, vectors.dim, n) / per_epoch / 1e9
             ratio = f"{bare_seconds[label.split()[1]] / seconds:7.2f}" if label.startswith("ours") else f"{'':7}"
             print(
                 f"{name:8} {label:18} {n_threads:>7} {seconds * scale:8.1f} {cpu * scale:9.1f} "

@@ -40,7 +40,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
-import inspect
 import json
 import os
 import re
@@ -56,7 +55,7 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, metrics
-from forcelang.models import architecture, declared, make_model, spec
+from forcelang.models import declared, make_model, spec, train_settings
 from forcelang.models.training import resolve_precision, set_threads
 from forcelang.phrases import BinaryVector, PhraseTable
 from forcelang.progress import bar
@@ -361,8 +360,8 @@ def evaluate_setting(
     if len(set(stems)) != len(stems):
         raise ValueError(f"splits: setting {setting!r} has duplicate split names")
 
-    takes_precision = "precision" in inspect.signature(architecture(spec(params, model).architecture)).parameters
-    summary = EvalSummary(precision=resolve_precision(params["train"]["precision"]) if takes_precision else "none")
+    train = train_settings(params, model)
+    summary = EvalSummary(precision=resolve_precision(train["precision"]) if "precision" in train else "none")
     tasks = []
     for i, (split, stem) in enumerate(zip(splits, stems)):
         seed = split_seed(params[model].get("seed", 0), setting, i)  # SVM_KNN has no seed: it draws nothing

@@ -180,10 +180,10 @@ def stage_run(stage: str, params: Mapping[str, Any], *, keys: list[str] | None =
     if set(config) != {"enabled", "experiment", "on_error"} or config["on_error"] not in ("warn", "fail"):
         raise ValueError(f"params.yaml tracking: expected enabled, experiment and on_error (warn|fail), got {config}")
     store, stage, stage_params = _Store(config), os.environ.get("DVC_STAGE") or stage, select_params(params, keys)
-    parent_id, ended, data = store.call(_open_parent, config["experiment"], params, stage) or (None, None, None)
+    parent_id, ended, found = store.call(_open_parent, config["experiment"], params, stage) or (None, None, None)
     run_id = store.call(_start_run, stage, {KIND_TAG: "stage", "dvc.stage": stage}, stage_params, parent_id)
-    if dataset and data is not None:
-        store.call(lambda mlflow: mlflow.log_input(data, context=dataset))
+    if dataset and found is not None:
+        store.call(_log_dataset, Path(params["data"]["raw_dir"]), found, dataset)
     with _sigterm_raises(), _ending(store, keep=ended), _ending(store):
         yield StageRun(store, run_id, parent_id, stage)
     if store.error and config["on_error"] == "fail":
@@ -246,11 +246,18 @@ def raw_dataset(raw_dir: Path, fingerprint: Mapping[str, Any]) -> Any:
                            name=f"{raw_dir.name} ({len(participants)} participants)")
 
 
+def _log_dataset(mlflow: Any, raw_dir: Path, fingerprint: Mapping[str, Any], context: str) -> None:
+    """Log :func:`raw_dataset` as the active run's input in ``context`` (nothing when it does not read)."""
+    data = raw_dataset(raw_dir, fingerprint)
+    if data is not None:
+        mlflow.log_input(data, context=context)
+
+
 def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any],
-                 stage: str) -> tuple[str, str | None, Any]:
+                 stage: str) -> tuple[str, str | None, dict | None]:
     """Make the pipeline run active: the newest with this configuration's key that holds no run of ``stage`` yet,
     or a new one with all params, the ``data.*`` tags and the raw data as its input dataset. Returns its id, its
-    status if FAILED or KILLED, and the dataset (None without a raw folder)."""
+    status if FAILED or KILLED, and the raw data's fingerprint (None without a raw folder)."""
     from mlflow.tracking.context.registry import resolve_tags
     for name, value in HTTP_ENV_DEFAULTS.items():
         os.environ.setdefault(name, value)
@@ -263,11 +270,10 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any],
     _end_orphans(mlflow)
     exp_name, raw_dir = os.environ.get("DVC_EXP_NAME"), (params.get("data") or {}).get("raw_dir")
     tags = {KIND_TAG: "pipeline", **({"dvc.exp_name": exp_name} if exp_name else {})}
-    data = None
+    found = None
     if raw_dir and Path(raw_dir).is_dir():
         from forcelang.rawdata import data_fingerprint
         found = data_fingerprint(Path(raw_dir))
-        data = raw_dataset(Path(raw_dir), found)
         tags.update({"data.fingerprint": str(found["sha256"]), "data.n_participants": str(len(found["participants"])),
                      "data.participants": ",".join(map(str, found["participants"]))})
     # the key: these tags, the params and the git commit that start_run will record (mlflow.source.git.commit)
@@ -279,13 +285,13 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any],
                                        f"tags.`dvc.stage` = '{stage}'", max_results=1, output_format="list"):
         run_id = mlflow.start_run(run_id=runs[0].info.run_id).info.run_id
         mlflow.set_tags(_owner())  # this process runs the pipeline run now
-        return run_id, runs[0].info.status if runs[0].info.status in ("FAILED", "KILLED") else None, data
+        return run_id, runs[0].info.status if runs[0].info.status in ("FAILED", "KILLED") else None, found
     run = mlflow.start_run(run_name=exp_name or f"pipeline {time.strftime('%Y-%m-%d %H:%M:%S')}",
                            tags={**tags, **_owner()})
     mlflow.log_params(flatten_params(params))
-    if data is not None:
-        mlflow.log_input(data, context="pipeline")
-    return run.info.run_id, False, data
+    if found is not None:
+        _log_dataset(mlflow, Path(raw_dir), found, "pipeline")
+    return run.info.run_id, False, found
 
 
 def _start_run(mlflow: Any, name: str, tags: dict[str, str], params: Mapping[str, str], parent_id: str) -> str:

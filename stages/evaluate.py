@@ -12,6 +12,7 @@ import typer
 from forcelang import io, tracking
 from forcelang.evaluate import Inputs, ProtocolProgress, evaluate_setting
 from forcelang.models import spec
+from forcelang.progress import progress_enabled
 
 
 def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
@@ -34,7 +35,7 @@ def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
         summary = evaluate_setting(
             setting, model, splits=splits[setting], params=params, inputs=inputs,
             out_dir=Path(paths["eval"]) / setting / model, workers=params["eval"]["workers"],
-            protocol=ProtocolProgress.scan(params, setting, model),
+            protocol=ProtocolProgress.scan(params, setting, model) if progress_enabled() else None,
         )
         log_setting(run, setting, model, summary.split_means, [s["name"] for s in splits[setting]])
         run.set_tags({"setting": setting, "model": model, "splits_fitted": str(len(summary.fitted)),

@@ -93,6 +93,13 @@ def phrase_vectors(params: Mapping[str, Any], name: str, data_phrases: Sequence[
 TRAIN_KEYS = ("precision", "random_draws")  # what a neural model takes from params.yaml's `train`, not its section
 
 
+def train_settings(params: Mapping[str, Any], name: str) -> dict[str, Any]:
+    """The ``train`` keys (:data:`TRAIN_KEYS`) model ``name``'s architecture takes, with their params values: ``{}``
+    for a model that trains no torch net (SVM_KNN)."""
+    taken = inspect.signature(architecture(spec(params, name).architecture).__init__).parameters
+    return {key: params["train"][key] for key in TRAIN_KEYS if key in taken}
+
+
 def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVectors,
                seed: int | None = None) -> Translator:
     """An unfitted model ``name`` from its params section, ``train.precision`` (the model resolves ``auto`` on this
@@ -111,7 +118,7 @@ def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVe
     kwargs = {("lambda_" if k == "lambda" else k): v for k, v in params[name].items()}
     taken = {k: p for k, p in inspect.signature(cls.__init__).parameters.items()
              if k not in ("self", "name", "phrase_vectors")}
-    kwargs.update({key: params["train"][key] for key in TRAIN_KEYS if key in taken})
+    kwargs.update(train_settings(params, name))
     if seed is not None and "seed" in taken:
         kwargs["seed"] = int(seed)
     unknown = sorted(set(kwargs) - set(taken))
