@@ -7,7 +7,7 @@ PORT   ?= 5000
 export PATH := $(BIN):$(PATH)
 
 MPNET  := .sbert/all-mpnet-base-v2/config.json
-.PHONY: install sbert test test-fast repro repro-improvements bench mlflow-ui clean
+.PHONY: install sbert test test-fast repro repro-improvements bench mlflow-ui serve clean
 
 install: $(STAMP)
 
@@ -50,6 +50,13 @@ bench: install
 
 mlflow-ui: install
 	$(BIN)/python -m forcelang.tracking_ui --port $(PORT)
+
+# A registered translator over HTTP (README: Serving a translator): POST /invocations on SERVE_PORT.
+MODEL      ?= DAE_S
+MODEL_URI  ?= models:/forcelang-$(MODEL)/latest
+SERVE_PORT ?= 5001
+serve: install
+	MLFLOW_TRACKING_URI=$${MLFLOW_TRACKING_URI:-sqlite:///$(CURDIR)/mlflow.db} $(BIN)/mlflow models serve -m '$(MODEL_URI)' --env-manager local --host 127.0.0.1 -p $(SERVE_PORT)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -131,6 +131,9 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - preprocess
+      - translate
+      - embed.sbert_model
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
@@ -162,6 +165,9 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - preprocess
+      - translate
+      - embed.sbert_model
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true
@@ -173,6 +179,7 @@ stages:
     deps:
       - ${paths.profiles}
       - ${paths.index}
+      - ${paths.norm_stats}
       - stages/train.py
       - forcelang/io.py
       - forcelang/progress.py
@@ -188,6 +195,9 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - preprocess
+      - translate
+      - embed.sbert_model
     outs:
       - ${paths.models}/${item.model}
 
@@ -198,6 +208,7 @@ stages:
     deps:
       - ${paths.profiles}
       - ${paths.index}
+      - ${paths.norm_stats}
       - ${paths.phrase_embeddings}
       - stages/train.py
       - forcelang/io.py
@@ -213,6 +224,9 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - preprocess
+      - translate
+      - embed.sbert_model
     outs:
       - ${paths.models}/${item.model}
 

@@ -139,6 +139,12 @@ tracking:                        # store: MLFLOW_TRACKING_URI, else sqlite <repo
   experiment: forcelang          # MLflow experiment holding one parent run per dvc repro / dvc exp run
   on_error: warn                 # warn | fail when the tracking store is unreachable (outputs are written either way)
 
+mlflow_models:                   # the train@MODEL translators in MLflow (with tracking.enabled; README: Serving a translator)
+  log: true                      # log each trained translator as an MLflow pyfunc model on its train@MODEL run
+  register: true                 # and register it as forcelang-<MODEL>: a new version when the model or its settings changed
+  encoder: reference             # reference: the model names embed.sbert_model, resolved where it is loaded | bundle: the
+                                 # encoder folder is copied into every logged model (~90 MB MiniLM, ~420 MB mpnet)
+
 paths:                           # every file between stages, written once: dvc.yaml and the stages read them here
   trials: data/interim/trials.parquet
   ingest_issues: reports/ingest_issues.csv

@@ -155,17 +155,41 @@ def project_models_dir() -> Path:
     return Path(io.load_params(params)["paths"]["models"])
 
 
+MODEL_HELP = ("A model under --models-dir ({default}), or an MLflow model URI: models:/forcelang-DAE_S/latest, "
+              "models:/forcelang-DAE_S@champion, models:/forcelang-DAE_S/3, runs:/<run id>/DAE_S (the project's "
+              "store, or MLFLOW_TRACKING_URI).")
+
+
+def load_language(model: str, models_dir: Optional[Path]):
+    """The :class:`ForceLanguage` ``--model`` names: a folder of ``--models-dir`` or an MLflow model URI."""
+    from forcelang.translate import ForceLanguage
+
+    if not model.startswith(("models:/", "runs:/")) and "://" not in model:  # a model name (mlflow stays unimported)
+        return ForceLanguage.load(models_dir or project_models_dir(), model)
+    if models_dir is not None:
+        raise UserError(f"--models-dir is for a model name, not the MLflow URI {model}", exit_code=2)
+    from mlflow.exceptions import MlflowException
+
+    from forcelang.mlflow_model import load_language as from_mlflow
+    from forcelang.tracking import tracking_uri
+    try:
+        return from_mlflow(model, tracking_uri=tracking_uri())
+    except MlflowException as err:
+        raise UserError(f"{model}: {err.message} (store {tracking_uri()}; `dvc repro` with tracking on registers "
+                        "forcelang-<MODEL>)") from None
+
+
 @app.command()
 def translate(
     texts: List[str] = typer.Argument(..., help="Texts to translate into force profiles."),
-    model: str = typer.Option("DAE_S", "--model", help="Trained model under --models-dir."),
+    model: str = typer.Option("DAE_S", "--model", help=MODEL_HELP.format(default="DAE_S")),
     out: Path = typer.Option(Path("translations"), "--out", help="Folder for <slug>.csv and <slug>.png per text."),
     models_dir: Optional[Path] = typer.Option(None, "--models-dir", help=MODELS_DIR_HELP),
 ) -> None:
     """Map each text to its MVV phrase (SBERT, threshold translate.sigma) and to a force profile in newtons."""
-    from forcelang.translate import ForceLanguage, slug, write_profile
+    from forcelang.translate import slug, write_profile
 
-    fl = ForceLanguage.load(models_dir or project_models_dir(), model)
+    fl = load_language(model, models_dir)
     taken: set[str] = set()
     for result in fl.translate_many(texts):
         csv_path, png_path = write_profile(result, out, slug(result.text, taken=taken))
@@ -176,15 +200,14 @@ def translate(
 @app.command()
 def describe(
     files: List[Path] = typer.Argument(..., help="CSV recordings: t,fx,fy,fz, or a raw forces.csv (each trial)."),
-    model: str = typer.Option("DAE_B", "--model", help="Trained model under --models-dir."),
+    model: str = typer.Option("DAE_B", "--model", help=MODEL_HELP.format(default="DAE_B")),
     models_dir: Optional[Path] = typer.Option(None, "--models-dir", help=MODELS_DIR_HELP),
 ) -> None:
     """Print the phrase a trained model gives each force recording; bad files get the validator's messages, and a
     recording too short or without force says so instead of a phrase (exit 1)."""
     from forcelang.rawdata import RawDataError
-    from forcelang.translate import ForceLanguage
 
-    fl = ForceLanguage.load(models_dir or project_models_dir(), model)
+    fl = load_language(model, models_dir)
     failed = False
     for file in files:
         try:  # a bad file does not stop the others

@@ -7,7 +7,8 @@ Data flow: ``data/interim/trials.parquet`` -> :func:`normalize` (stage ``normali
 ``normalized.parquet`` + ``norm_stats.csv`` -> :func:`profiles` (stage ``resample``) -> ``profiles.npz`` +
 ``index.parquet``. :func:`preprocess_recording` runs the same steps on one new recording (``forcelang describe``)
 and :func:`impulse_to_force` maps an impulse profile back to forces; :func:`predicted_force` does so for a
-predicted one as ``forcelang translate`` does (a Savitzky-Golay differentiator by default).
+predicted one as ``forcelang translate`` does (a Savitzky-Golay differentiator by default); :func:`median_scale` is
+the reference scale in newtons that a trained model's predictions are multiplied by.
 
 Shapes: a trial's raw samples are ``t`` (n,) and ``forces`` (n, 3) in the order fx, fy, fz; a resampled force
 tensor is (3, steps); an impulse profile is the flattened [Jx, Jy, Jz], (3 * steps,).
@@ -15,6 +16,8 @@ tensor is (3, steps); an impulse profile is the flattened [Jx, Jy, Jz], (3 * ste
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -23,6 +26,7 @@ from scipy.ndimage import uniform_filter1d
 from scipy.signal import savgol_filter
 
 from forcelang import vocab
+from forcelang.io import InputError
 
 #: ``preprocess.normalize``: ``none`` (the authors' code, default), per participant ``max_abs`` / ``rms``, or one
 #: scale for the whole data set, ``dataset_max_abs`` (the largest |F| of every participant's trials).
@@ -232,3 +236,15 @@ def profiles(
     index["t0"] = [float(t[0]) for t in table["t"]]
     grid = np.linspace(0.0, duration, steps)
     return impulse.astype(np.float32), force.astype(np.float32), grid, index[INDEX_COLUMNS]
+
+
+def median_scale(norm_stats: str | os.PathLike) -> float:
+    """The median participant scale (N) of a ``norm_stats.csv``: the reference for predictions in newtons."""
+    norm_stats = Path(norm_stats)
+    if not norm_stats.is_file():
+        raise FileNotFoundError(f"{norm_stats}: missing; it maps model outputs back to newtons. Run `dvc repro "
+                                "normalize` in the project that trained the model, or pass a reference scale")
+    scales = pd.read_csv(norm_stats)["scale"].to_numpy(dtype=float)
+    if scales.size == 0:
+        raise InputError(f"{norm_stats}: no participant scales; rerun `dvc repro normalize`")
+    return float(np.median(scales))

@@ -134,8 +134,10 @@ class StageRun:
     """One MLflow run; a no-op when tracking is off or the store failed, but its arguments are checked either way
     (metric values must be numbers, artifacts must exist), so a misuse fails the same with tracking on or off."""
 
-    def __init__(self, store: _Store, run_id: str | None, parent_id: str | None, stage: str) -> None:
+    def __init__(self, store: _Store, run_id: str | None, parent_id: str | None, stage: str,
+                 fingerprint: Mapping[str, Any] | None = None) -> None:
         self.run_id, self._store, self._parent_id, self._stage = run_id, store, parent_id, stage
+        self.fingerprint = fingerprint  # the raw data's (rawdata.data_fingerprint), None when not logged
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
         """Log ``metrics`` at ``step`` (0 when None). Summaries (``step=None``) also go on the pipeline run: dotted
@@ -161,12 +163,47 @@ class StageRun:
             raise FileNotFoundError(f"tracking: artifact folder {folder} is not a folder")
         self._store.call(lambda mlflow: mlflow.log_artifacts(str(folder), artifact_path, run_id=self.run_id))
 
+    def log_translator(self, folder: str | Path, *, model: str, params: Mapping[str, Any],
+                       norm_stats: str | Path) -> dict[str, Any] | None:
+        """Log the trained model in ``folder`` as an MLflow pyfunc model on this run and register it as
+        ``forcelang-<model>`` (``mlflow_models`` params; :func:`forcelang.mlflow_model.log_translator`), the version
+        tagged with the data fingerprint, the participants and the git commit; its reference scale in newtons is the
+        median of ``norm_stats`` (read only when the model is logged). Returns its ``model_uri`` and ``version``;
+        None when tracking is off, the store failed or ``mlflow_models.log`` is false."""
+        config = params["mlflow_models"]
+        if set(config) != {"log", "register", "encoder"}:
+            raise ValueError(f"params.yaml mlflow_models: expected log, register and encoder, got {dict(config)}")
+        if not Path(folder, "config.json").is_file():
+            raise FileNotFoundError(f"tracking: {folder} holds no trained model (config.json)")
+        if not config["log"]:
+            return None
+        found = self.fingerprint or {}
+        tags = {key: value for key, value in {
+            "data.fingerprint": found.get("sha256"),
+            "data.n_participants": len(found["participants"]) if "participants" in found else None,
+            "data.participants": ",".join(map(str, found.get("participants", []))) or None,
+            "git.commit": _git_commit(repo_root()),
+        }.items() if value is not None}
+
+        def log(mlflow: Any) -> dict[str, Any]:
+            from forcelang import mlflow_model
+            from forcelang.preprocess import median_scale
+            return mlflow_model.log_translator(mlflow, run_id=self.run_id, model=model, folder=Path(folder),
+                                               params=params, reference_scale=median_scale(norm_stats),
+                                               encoder=str(config["encoder"]), register=bool(config["register"]),
+                                               version_tags={k: str(v) for k, v in tags.items()})
+        logged = self._store.call(log)
+        if logged:
+            self.set_tags({"forcelang.model_uri": logged["model_uri"],
+                           **({"forcelang.model_version": str(logged["version"])} if logged["version"] else {})})
+        return logged
+
     @contextlib.contextmanager
     def nested(self, name: str, params: Mapping[str, Any] | None = None) -> Iterator["StageRun"]:
         """A child run named ``name`` with ``params``; its summaries go on the pipeline run as this run's do."""
         child_id = self._store.call(_start_run, name, {KIND_TAG: "nested"}, flatten_params(params or {}), self.run_id)
         with _ending(self._store):
-            yield StageRun(self._store, child_id, self._parent_id, self._stage)
+            yield StageRun(self._store, child_id, self._parent_id, self._stage, self.fingerprint)
 
 
 @contextlib.contextmanager
@@ -185,7 +222,7 @@ def stage_run(stage: str, params: Mapping[str, Any], *, keys: list[str] | None =
     if dataset and found is not None:
         store.call(_log_dataset, Path(params["data"]["raw_dir"]), found, dataset)
     with _sigterm_raises(), _ending(store, keep=ended), _ending(store):
-        yield StageRun(store, run_id, parent_id, stage)
+        yield StageRun(store, run_id, parent_id, stage, found)
     if store.error and config["on_error"] == "fail":
         raise TrackingError(f"{store.error}; the stage's outputs are written (tracking.on_error: fail)")
 
@@ -213,6 +250,16 @@ def _end_orphans(mlflow: Any) -> None:
         pid = int(run.data.tags.get(PID_TAG, "0"))
         if pid != os.getpid() and not _alive(pid):
             client.set_terminated(run.info.run_id, "KILLED")
+
+
+def _git_commit(root: Path) -> str | None:
+    """The checked-out commit of ``root`` (None outside a git repository)."""
+    import subprocess
+    try:
+        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (done.stdout.strip() or None) if done.returncode == 0 else None
 
 
 def _alive(pid: int) -> bool:

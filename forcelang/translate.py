@@ -44,7 +44,8 @@ import pandas as pd
 from forcelang import io, sbert
 from forcelang.models import Translator, load_model
 from forcelang.phrases import PhraseTable, open_vocabulary
-from forcelang.preprocess import participant_scales, predicted_force, preprocess_recording, resample_trial
+from forcelang.preprocess import (median_scale, participant_scales, predicted_force, preprocess_recording,
+                                  resample_trial)
 from forcelang.rawdata import Problem, RawDataError, read_forces
 from forcelang.schemas import FORCES_COLUMNS, SAMPLE_COLUMNS
 from forcelang.vocab import AXIS_COLOURS, Phrase, phrase_label
@@ -270,18 +271,6 @@ class ForceLanguage:
         inputs = np.stack([preprocess_recording(t, forces, scale=scale, duration=self.duration, steps=self.steps,
                                                 trim=self.trim) for t, forces in recordings])
         return list(self.translator.force_to_phrase(inputs))
-
-
-def median_scale(norm_stats: str | os.PathLike) -> float:
-    """The median participant scale (N) of a ``norm_stats.csv``: the reference for predictions in newtons."""
-    norm_stats = Path(norm_stats)
-    if not norm_stats.is_file():
-        raise FileNotFoundError(f"{norm_stats}: missing; it maps model outputs back to newtons. Run `dvc repro "
-                                "normalize` in the project that trained the model, or pass a reference scale")
-    scales = pd.read_csv(norm_stats)["scale"].to_numpy(dtype=float)
-    if scales.size == 0:
-        raise io.InputError(f"{norm_stats}: no participant scales; rerun `dvc repro normalize`")
-    return float(np.median(scales))
 
 
 def recording_scale(forces: Sequence[np.ndarray], method: str) -> float:

@@ -1,10 +1,13 @@
 """Stage ``train_{b,s}@MODEL``: fit one translator on the whole configured data set, save it to
 ``<paths.models>/<MODEL>/``.
 
-In: ``paths.profiles`` (``impulse``), ``paths.index`` (the phrase labels, row ``i`` describing profile ``i``), and
-for the SBERT models ``paths.phrase_embeddings``; params ``<MODEL>``, ``binary`` (binary models) and ``train``
-(``threads``, ``precision``). Out: ``<paths.models>/<MODEL>/`` (``config.json`` + weights), written atomically.
-These are the models the ``translate`` / ``describe`` commands load.
+In: ``paths.profiles`` (``impulse``), ``paths.index`` (the phrase labels, row ``i`` describing profile ``i``),
+``paths.norm_stats`` (the reference scale in newtons of the logged model), and for the SBERT models
+``paths.phrase_embeddings``; params ``<MODEL>``, ``binary`` (binary models), ``train`` (``threads``, ``precision``,
+``random_draws``), and what the logged model translates with (``preprocess``, ``translate``, ``embed.sbert_model``).
+Out: ``<paths.models>/<MODEL>/`` (``config.json`` + weights), written atomically: the models the ``translate`` /
+``describe`` commands load. With tracking on, the run also logs the model as an MLflow pyfunc model and registers it
+as ``forcelang-<MODEL>`` (``mlflow_models``; :mod:`forcelang.mlflow_model`).
 """
 
 from __future__ import annotations
@@ -41,8 +44,12 @@ def main(model: str = typer.Argument(..., help="a model params.yaml declares und
         run.log_metrics(metrics)
         if "precision" in translator.params:  # the neural models: train.precision as resolved on this machine
             run.set_tags({"precision": translator.params["precision"]})
-        run.log_artifacts(out, artifact_path=f"models/{model}")
-        typer.echo(f"train@{model}: fitted on {len(phrases)} trials -> {out}")
+        logged = run.log_translator(out, model=model, params=params, norm_stats=paths["norm_stats"])
+        if logged is None:  # no MLflow model (mlflow_models.log false, tracking off): the files as run artifacts
+            run.log_artifacts(out, artifact_path=f"models/{model}")
+        where = "" if not logged else f", MLflow model {logged['model_uri']}" + (
+            f" (forcelang-{model} version {logged['version']})" if logged["version"] else "")
+        typer.echo(f"train@{model}: fitted on {len(phrases)} trials -> {out}{where}")
 
 
 if __name__ == "__main__":

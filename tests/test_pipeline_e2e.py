@@ -163,4 +163,7 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
 
     artifacts = {a.path for a in client.list_artifacts(stage_runs["report"].info.run_id)}
     assert {"figures", "metrics.json"} <= artifacts
-    assert client.list_artifacts(stage_runs["train_s@DAE_S"].info.run_id, "models/DAE_S")
+    train = stage_runs["train_s@DAE_S"]  # the translator as an MLflow model, registered (tests/test_mlflow_model.py)
+    assert train.data.tags["forcelang.model_uri"].startswith("models:/m-")
+    assert client.get_model_version("forcelang-DAE_S", train.data.tags["forcelang.model_version"]).run_id == \
+        train.info.run_id

@@ -479,3 +479,24 @@ def test_the_pipeline_and_the_train_and_evaluate_runs_log_the_raw_data_as_their_
     assert [c["name"] for c in schema["mlflow_colspec"]] == ["trial", "phrase", "participant"]
     [(name, digest, _, _)] = inputs(second)
     assert name == "raw (3 participants)" and digest == second.data.tags["data.fingerprint"][:16] != fingerprint[:16]
+
+
+def test_log_translator_logs_nothing_when_mlflow_models_log_is_off_and_checks_its_section(local_store, tmp_path):
+    """``mlflow_models.log: false``: no MLflow model (the train stage then logs the folder as plain artifacts); a
+    section without its three keys is named. Logging and registering a real model: tests/test_mlflow_model.py."""
+    params = yaml.safe_load(Path("params.yaml").read_text())
+    folder = tmp_path / "models" / "M"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text("{}")
+    with stage_run("train@M", params, keys=["MODEL"]) as run:
+        off = {"log": False, "register": True, "encoder": "reference"}
+        assert run.log_translator(folder, model="M", params={**params, "mlflow_models": off},
+                                  norm_stats=tmp_path / "absent.csv") is None
+        with pytest.raises(ValueError, match="mlflow_models: expected log, register and encoder"):
+            run.log_translator(folder, model="M", params={**params, "mlflow_models": {"log": True}},
+                               norm_stats=tmp_path / "absent.csv")
+        with pytest.raises(FileNotFoundError, match="holds no trained model"):
+            run.log_translator(tmp_path, model="M", params={**params, "mlflow_models": off}, norm_stats="x")
+    [train] = [r for r in all_runs(local_store) if r.info.run_name == "train@M"]
+    assert "forcelang.model_uri" not in train.data.tags
+    assert client_for(local_store).search_logged_models([train.info.experiment_id]) == []

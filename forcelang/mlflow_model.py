@@ -1,0 +1,289 @@
+"""The trained translators as MLflow models: logged by the ``train@MODEL`` stages, registered as
+``forcelang-<MODEL>``, loaded with ``mlflow.pyfunc.load_model`` and served by ``mlflow models serve``.
+
+Where it sits: at the end of ``train_{b,s}@MODEL -> models/<MODEL>/``, beside :class:`~forcelang.translate
+.ForceLanguage`, which does the work. A logged model holds
+
+- ``artifacts/<MODEL>/``: the model folder the train stage wrote (``config.json`` + ``weights.safetensors`` or the
+  SVM's ``.skops`` files, ``phrase_table.npz`` for an SBERT model) -- never a pickle;
+- ``artifacts/forcelang.json``: what :class:`ForceLanguage` needs beside the weights (the params it translates with and
+  the reference scale in newtons of the project that trained it), and which encoder maps open-vocabulary text;
+- ``artifacts/encoder/`` when ``tracking.model_encoder`` is ``bundle``: the sentence-transformers folder itself;
+- the model's code as a *model from code* (:mod:`forcelang.mlflow_model_code`, no pickled Python object).
+
+``predict`` takes a DataFrame of one of two kinds (the signature declares both, every column optional):
+
+- a ``text`` column: phrase -> force. One row per text: ``text``, the mapped MVV ``phrase`` (its sentence, empty
+  below ``translate.sigma``), ``modifier``, ``direction``, ``similarity``, ``t`` (steps,) s and ``force``
+  (steps x 3: fx, fy, fz in N);
+- ``t, fx, fy, fz`` samples (s, N), optionally with a ``recording`` column naming which recording each sample belongs
+  to (one recording without it): force -> phrase. One row per recording, in order of first appearance:
+  ``recording``, ``phrase``, ``modifier``, ``direction``. Each recording is scaled by its own statistic, as
+  ``forcelang describe`` scales one ``t,fx,fy,fz`` file.
+
+Anything else (both kinds, neither, a recording too short or without force) is an ``MlflowException`` with
+``INVALID_PARAMETER_VALUE``, which ``mlflow models serve`` answers with HTTP 400 and the message.
+
+The encoder for ``text`` input: by default (``reference``) the model records ``embed.sbert_model`` and resolves it
+when first asked to map a text, exactly as ``forcelang translate`` does (:func:`forcelang.sbert.resolve_model_dir`:
+the packaged MiniLM, ``.sbert/`` of the working directory or of the forcelang checkout, a local folder, the local
+Hugging Face cache), so versions do not carry 420 MB of mpnet each; force -> phrase never needs it. ``bundle`` copies
+the encoder folder into the model, for a machine that has forcelang but not the encoder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping
+
+import mlflow.pyfunc
+import numpy as np
+import pandas as pd
+
+from forcelang import io
+
+if TYPE_CHECKING:
+    from forcelang.translate import ForceLanguage
+
+SETTINGS_FILE = "forcelang.json"
+CODE_FILE = Path(__file__).with_name("mlflow_model_code.py")
+REGISTERED_PREFIX = "forcelang-"
+DIGEST_TAG = "forcelang.model_digest"  # on a model version: the files and settings it was made from
+ENCODERS = ("reference", "bundle")
+TEXT_COLUMN, RECORDING_COLUMN = "text", "recording"
+SAMPLE_COLUMNS = ("t", "fx", "fy", "fz")
+#: What a logged model lists as its requirements (``mlflow models serve --env-manager local`` uses this
+#: environment; the list says what the model was made with). forcelang itself must be installed.
+REQUIREMENTS = ("forcelang", "mlflow", "numpy", "pandas", "scipy", "torch", "safetensors", "scikit-learn", "skops",
+                "sentence-transformers")
+#: The params a served translator reads (``ForceLanguage``): preprocessing of recordings, the open-vocabulary
+#: mapping and force derivation, the encoder; stored with the model and tagged on its version.
+SERVED_PARAMS = ("preprocess", "translate", "embed")
+
+
+def registered_name(model: str) -> str:
+    """The registry name of model ``model``: ``forcelang-DAE_S``."""
+    return f"{REGISTERED_PREFIX}{model}"
+
+
+# ------------------------------------------------------------------------------------------------ the model
+
+
+class TranslatorModel(mlflow.pyfunc.PythonModel):
+    """The pyfunc model wrapping one :class:`ForceLanguage` (:mod:`forcelang.mlflow_model_code` makes it)."""
+
+    language: "ForceLanguage"
+
+    def load_context(self, context: Any) -> None:
+        from forcelang.models import load_model
+        from forcelang.translate import ForceLanguage
+
+        settings = io.read_json(context.artifacts["settings"])
+        params = dict(settings["params"])
+        if "encoder" in context.artifacts:  # bundled: the folder inside the model, whatever params named
+            params["embed"] = {**params["embed"], "sbert_model": context.artifacts["encoder"]}
+        self.language = ForceLanguage(translator=load_model(context.artifacts["translator"]), params=params,
+                                      reference_scale=float(settings["reference_scale"]))
+
+    def predict(self, context: Any, model_input: pd.DataFrame, params: dict[str, Any] | None = None) -> pd.DataFrame:
+        return predict(self.language, pd.DataFrame(model_input))
+
+
+def _invalid(message: str) -> Exception:
+    from mlflow.exceptions import MlflowException
+    from mlflow.protos.databricks_pb2 import INVALID_PARAMETER_VALUE
+
+    return MlflowException(message, error_code=INVALID_PARAMETER_VALUE)
+
+
+def predict(language: "ForceLanguage", frame: pd.DataFrame) -> pd.DataFrame:
+    """The served answer to ``frame`` (module docstring): phrase -> force for a ``text`` column, force -> phrase for
+    ``t, fx, fy, fz`` samples."""
+    columns = [c for c in frame.columns if frame[c].notna().any()]  # the signature fills absent columns with None
+    has_text, samples = TEXT_COLUMN in columns, [c for c in SAMPLE_COLUMNS if c in columns]
+    if has_text and samples:
+        raise _invalid(f"expected either a {TEXT_COLUMN!r} column (phrase -> force) or {', '.join(SAMPLE_COLUMNS)} "
+                       f"samples (force -> phrase), got both: {columns}")
+    if has_text:
+        return _translate(language, frame[TEXT_COLUMN])
+    if len(samples) == len(SAMPLE_COLUMNS):
+        return _describe(language, frame)
+    raise _invalid(f"expected a {TEXT_COLUMN!r} column (phrase -> force) or the columns {', '.join(SAMPLE_COLUMNS)} "
+                   f"with an optional {RECORDING_COLUMN!r} (force -> phrase), got {list(frame.columns)}")
+
+
+def _translate(language: "ForceLanguage", texts: pd.Series) -> pd.DataFrame:
+    if texts.isna().any():
+        raise _invalid(f"{TEXT_COLUMN!r}: row(s) {np.flatnonzero(texts.isna().to_numpy()).tolist()} hold no text")
+    results = language.translate_many([str(t) for t in texts])
+    return pd.DataFrame({
+        TEXT_COLUMN: [r.text for r in results],
+        "phrase": [r.phrase_text for r in results],
+        "modifier": [r.phrase[0] for r in results],
+        "direction": [r.phrase[1] for r in results],
+        "similarity": [float(r.similarity) for r in results],
+        "t": [r.t.tolist() for r in results],
+        "force": [r.force.tolist() for r in results],
+    })
+
+
+def _describe(language: "ForceLanguage", frame: pd.DataFrame) -> pd.DataFrame:
+    if RECORDING_COLUMN in frame and frame[RECORDING_COLUMN].notna().any():
+        keys = frame[RECORDING_COLUMN].astype(str)
+    else:
+        keys = pd.Series(["0"] * len(frame), index=frame.index)
+    names, phrases, problems = [], [], []
+    for name, samples in frame.groupby(keys, sort=False):
+        values = samples[list(SAMPLE_COLUMNS)].apply(pd.to_numeric, errors="coerce").to_numpy(dtype=float)
+        bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+        try:
+            if bad.size:
+                raise ValueError(f"row(s) {samples.index[bad].tolist()} hold a missing or non-numeric sample")
+            phrase = language.describe(values[:, 0], values[:, 1:])
+        except ValueError as err:
+            problems.append(f"recording {name!r}: {err}")
+            continue
+        names.append(str(name))
+        phrases.append(phrase)
+    if problems:
+        raise _invalid("; ".join(problems))
+    from forcelang.vocab import phrase_label
+
+    return pd.DataFrame({RECORDING_COLUMN: names, "phrase": [phrase_label(*p) for p in phrases],
+                         "modifier": [p[0] for p in phrases], "direction": [p[1] for p in phrases]})
+
+
+# ------------------------------------------------------------------------------------------------ logging
+
+
+def signature() -> Any:
+    """Inputs: ``text`` or ``recording, t, fx, fy, fz`` (every column optional); outputs: both answers' columns."""
+    from mlflow.models import ModelSignature
+    from mlflow.types.schema import AnyType, Array, ColSpec, Schema
+
+    inputs = Schema([ColSpec("string", TEXT_COLUMN, required=False),
+                     ColSpec(AnyType(), RECORDING_COLUMN, required=False),
+                     *(ColSpec("double", c, required=False) for c in SAMPLE_COLUMNS)])
+    outputs = Schema([ColSpec("string", TEXT_COLUMN, required=False),
+                      ColSpec(AnyType(), RECORDING_COLUMN, required=False),
+                      ColSpec("string", "phrase"), ColSpec("string", "modifier"), ColSpec("string", "direction"),
+                      ColSpec("double", "similarity", required=False),
+                      ColSpec(Array("double"), "t", required=False),
+                      ColSpec(Array(Array("double")), "force", required=False)])
+    return ModelSignature(inputs=inputs, outputs=outputs)
+
+
+def input_example() -> pd.DataFrame:
+    return pd.DataFrame({TEXT_COLUMN: ["move gently forward"]})
+
+
+def requirements() -> list[str]:
+    """``name==version`` of :data:`REQUIREMENTS` as installed here."""
+    pins = []
+    for dist in REQUIREMENTS:
+        try:
+            pins.append(f"{dist}=={importlib.metadata.version(dist)}")
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return pins
+
+
+def served_params(params: Mapping[str, Any]) -> dict[str, Any]:
+    """The sections of ``params`` a served translator reads (:data:`SERVED_PARAMS`)."""
+    return {key: params[key] for key in SERVED_PARAMS}
+
+
+def folder_digest(folder: Path, settings: Mapping[str, Any]) -> str:
+    """SHA-256 over the model folder's files (names and bytes) and its settings: equal for a retrain that produced the
+    same model, so the registry gets no new version for it."""
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
+    for file in sorted(p for p in folder.rglob("*") if p.is_file()):
+        digest.update(file.relative_to(folder).as_posix().encode() + b"\0" + io.file_sha256(file).encode())
+    return digest.hexdigest()
+
+
+def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params: Mapping[str, Any],
+                   reference_scale: float, encoder: str = "reference", register: bool = True,
+                   version_tags: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Log the model in ``folder`` (the train stage's output) on run ``run_id`` as an MLflow pyfunc model named
+    ``model`` and, with ``register``, register it as ``forcelang-<model>`` unless its newest version already holds the
+    same files and settings (:func:`folder_digest`). ``version_tags`` (data fingerprint, participants, git commit)
+    go on a new version with the params and the digest. Returns ``{"model_uri", "version"}`` (version None when not
+    registered, the existing one's number when the model was already there)."""
+    import tempfile
+
+    from forcelang import sbert
+
+    if encoder not in ENCODERS:
+        raise ValueError(f"params.yaml mlflow_models.encoder must be one of {ENCODERS}, got {encoder!r}")
+    settings = {"model": model, "params": served_params(params), "reference_scale": float(reference_scale),
+                "encoder": sbert.model_id(str(params["embed"]["sbert_model"])), "encoder_bundled": encoder == "bundle"}
+    digest = folder_digest(folder, settings)
+    with tempfile.TemporaryDirectory() as tmp:
+        settings_file = Path(tmp) / SETTINGS_FILE
+        io.write_json(settings_file, {**settings, "digest": digest})
+        artifacts = {"translator": str(folder), "settings": str(settings_file)}
+        if encoder == "bundle":
+            artifacts["encoder"] = str(sbert.resolve_model_dir(str(params["embed"]["sbert_model"])))
+        active = mlflow.active_run()
+        if active is None or active.info.run_id != run_id:  # log_model logs to the active run: the stage's
+            raise RuntimeError(f"log_translator: run {run_id} must be the active run")
+        info = _log_model(mlflow, name=model, python_model=str(CODE_FILE), artifacts=artifacts,
+                          signature=signature(), input_example=input_example(), pip_requirements=requirements(),
+                          metadata={"forcelang_model": model, "digest": digest})
+    if not register:
+        return {"model_uri": info.model_uri, "version": None}
+    name = registered_name(model)
+    client = mlflow.MlflowClient()
+    newest = _newest_version(client, name)
+    if newest is not None and newest.tags.get(DIGEST_TAG) == digest:
+        return {"model_uri": info.model_uri, "version": int(newest.version), "new": False}
+    tags = {**(version_tags or {}), DIGEST_TAG: digest,
+            "params": json.dumps(served_params(params) | {model: params[model], "train": params["train"]},
+                                 sort_keys=True, default=str)}
+    version = mlflow.register_model(info.model_uri, name, tags=tags)
+    return {"model_uri": info.model_uri, "version": int(version.version), "new": True}
+
+
+def _log_model(mlflow: Any, **kwargs: Any) -> Any:
+    """``mlflow.pyfunc.log_model`` without writing bytecode: validating the input example imports the code file from
+    the model's own folder, which would leave a ``__pycache__/`` in the logged model."""
+    import sys
+
+    before, sys.dont_write_bytecode = sys.dont_write_bytecode, True
+    try:
+        return mlflow.pyfunc.log_model(**kwargs)
+    finally:
+        sys.dont_write_bytecode = before
+
+
+def _newest_version(client: Any, name: str) -> Any:
+    from mlflow.exceptions import MlflowException
+
+    try:
+        versions = client.search_model_versions(f"name = '{name}'", order_by=["version_number DESC"], max_results=1)
+    except MlflowException:
+        return None
+    return versions[0] if versions else None
+
+
+# ------------------------------------------------------------------------------------------------ loading
+
+
+def load_language(uri: str, *, tracking_uri: str | None = None) -> "ForceLanguage":
+    """The :class:`ForceLanguage` of the logged or registered model ``uri`` (``models:/forcelang-DAE_S/latest``,
+    ``models:/forcelang-DAE_S@champion``, ``runs:/<run>/DAE_S``), from ``tracking_uri`` (default: MLflow's own
+    resolution, ``MLFLOW_TRACKING_URI``)."""
+    import mlflow
+
+    if tracking_uri:
+        mlflow.set_tracking_uri(tracking_uri)
+        mlflow.set_registry_uri(tracking_uri)
+    loaded = mlflow.pyfunc.load_model(uri)
+    wrapped = loaded.unwrap_python_model()
+    if not isinstance(wrapped, TranslatorModel):
+        raise ValueError(f"{uri}: not a forcelang translator (its python model is {type(wrapped).__name__})")
+    return wrapped.language
