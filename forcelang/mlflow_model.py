@@ -112,7 +112,8 @@ def predict(language: "ForceLanguage", frame: pd.DataFrame) -> pd.DataFrame:
     if len(samples) == len(SAMPLE_COLUMNS):
         return _describe(language, frame)
     raise _invalid(f"expected a {TEXT_COLUMN!r} column (phrase -> force) or the columns {', '.join(SAMPLE_COLUMNS)} "
-                   f"with an optional {RECORDING_COLUMN!r} (force -> phrase), got {list(frame.columns)}")
+                   f"with an optional {RECORDING_COLUMN!r} (force -> phrase), got "
+                   f"{columns or 'none of them (columns the signature does not name are dropped)'}")
 
 
 def _translate(language: "ForceLanguage", texts: pd.Series) -> pd.DataFrame:
