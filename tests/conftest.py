@@ -1,5 +1,5 @@
-"""Shared test helpers: the repository's params, a synthetic study, raw participant folders (SPEC §2), and the
-digitized real data.
+"""Shared test helpers: the repository's params, a synthetic study, raw participant folders (SPEC §2), the digitized
+real data, and the MLflow UI as ``make mlflow-ui`` serves it (``mlflow_ui``).
 
 Import the plain helpers in a test module with ``from conftest import repo_params, synthetic_study, DIGITIZED``;
 the ``make_participant`` fixture writes a small valid participant under ``tmp_path``.
@@ -7,14 +7,22 @@ the ``make_participant`` fixture writes a small valid participant under ``tmp_pa
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import functools
 import hashlib
+import os
 import shutil
+import signal
+import socket
 import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pytest
@@ -165,3 +173,51 @@ def copy_project(dest: Path, *, params: dict | None = None) -> Path:
         (dest / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False), encoding="utf-8")
     subprocess.run(["git", "init", "-q"], cwd=dest, check=True)
     return dest
+
+
+# ---- the MLflow UI (tests/test_tracking_ui.py, tests/test_mlflow_ui_browser.py) ----
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_healthy(base: str, server: subprocess.Popen, log: Path, limit_s: float = 180) -> None:
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        assert server.poll() is None, f"mlflow server exited: {log.read_text()}"
+        try:
+            with urllib.request.urlopen(f"{base}/health", timeout=5) as response:
+                if response.status == 200:
+                    return
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            time.sleep(1)
+    pytest.fail(f"mlflow server did not answer /health within {limit_s} s: {log.read_text()}")
+
+
+def stop(server: subprocess.Popen) -> None:
+    """SIGTERM to the server's process group (its gunicorn/uvicorn workers too), SIGKILL after 30 s."""
+    if server.poll() is None:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(timeout=30)
+
+
+@contextlib.contextmanager
+def mlflow_ui(root: Path, env: Mapping[str, str]) -> Iterator[tuple[str, Path]]:
+    """The UI as ``make mlflow-ui`` starts it (``python -m forcelang.tracking_ui --port PORT`` in ``root``) on a free
+    port; yields its base URL, once ``/health`` answers, and its log file; stopped on exit."""
+    port, log = free_port(), root / "mlflow-ui.log"
+    with open(log, "w") as log_file:
+        server = subprocess.Popen([sys.executable, "-m", "forcelang.tracking_ui", "--port", str(port)], cwd=root,
+                                  env=dict(env), stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        base = f"http://127.0.0.1:{port}"
+        wait_healthy(base, server, log)
+        yield base, log
+    finally:
+        stop(server)

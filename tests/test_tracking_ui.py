@@ -8,19 +8,17 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import textwrap
-import time
-import urllib.error
 import urllib.parse
 import urllib.request
 from pathlib import Path
 
 import pytest
 import yaml
+
+from conftest import mlflow_ui
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
@@ -52,40 +50,11 @@ FAKE_DVC = textwrap.dedent('''
 ''')
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def get_json(url: str, body: dict | None = None) -> dict:
     data = None if body is None else json.dumps(body).encode()
     request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"})
     with urllib.request.urlopen(request, timeout=30) as response:
         return json.load(response)
-
-
-def wait_healthy(base: str, server: subprocess.Popen, log: Path, limit_s: float = 180) -> None:
-    deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline:
-        assert server.poll() is None, f"mlflow server exited: {log.read_text()}"
-        try:
-            with urllib.request.urlopen(f"{base}/health", timeout=5) as response:
-                if response.status == 200:
-                    return
-        except (urllib.error.URLError, ConnectionError, TimeoutError):
-            time.sleep(1)
-    pytest.fail(f"mlflow server did not answer /health within {limit_s} s: {log.read_text()}")
-
-
-def stop(server: subprocess.Popen) -> None:
-    if server.poll() is None:
-        os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.wait(timeout=30)
 
 
 def clean_env() -> dict[str, str]:
@@ -137,19 +106,9 @@ def test_mlflow_server_serves_runs_logged_directly_and_over_http(tmp_path):
     run_pipeline(tmp_path, "forcelang", tracking_uri=None)  # straight into <repo>/mlflow.db
     assert (tmp_path / "mlflow.db").is_file()
 
-    port = free_port()
-    base, log = f"http://127.0.0.1:{port}", tmp_path / "server.log"
-    env = clean_env()
-    with open(log, "w") as log_file:
-        server = subprocess.Popen([sys.executable, "-m", "forcelang.tracking_ui", "--port", str(port)], cwd=tmp_path,
-                                  env=env, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        wait_healthy(base, server, log)
+    with mlflow_ui(tmp_path, clean_env()) as (base, log):
         assert f"MLflow UI: {base}" in log.read_text()
         run_pipeline(tmp_path, "over-http", tracking_uri=base)
         api = f"{base}/api/2.0/mlflow"
         check_pipeline(api, base, "forcelang")
         check_pipeline(api, base, "over-http")
-    finally:
-        stop(server)
-    assert server.returncode is not None
