@@ -7,7 +7,7 @@ PORT   ?= 5000
 export PATH := $(BIN):$(PATH)
 
 MPNET  := .sbert/all-mpnet-base-v2/config.json
-.PHONY: install sbert test test-fast repro repro-improvements bench mlflow-ui clean
+.PHONY: install sbert browser test test-fast repro repro-improvements bench mlflow-ui ui-screenshots clean
 
 install: $(STAMP)
 
@@ -23,7 +23,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet torch==2.13.0 -e '.[dev]'
 	touch $(STAMP)
 
-test: install
+# Debian's chromium, which tests/test_mlflow_ui_browser.py drives with Playwright (Playwright's own browser is a download
+# from a host outside the package registries). Best effort, about 15 s once: without root or apt that test is skipped.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  echo "make: installing Debian's chromium for tests/test_mlflow_ui_browser.py"; \
+	  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null; } \
+	  || echo "make: could not install chromium; tests/test_mlflow_ui_browser.py will be skipped" >&2; }
+
+test: install browser
 	$(BIN)/python -m pytest
 
 test-fast: install
@@ -50,6 +58,10 @@ bench: install
 
 mlflow-ui: install
 	$(BIN)/python -m forcelang.tracking_ui --port $(PORT)
+
+# The README's pictures of the UI (docs/ui/*.png), taken by the browser test on a tiny project of its own.
+ui-screenshots: install browser
+	FORCELANG_UI_SCREENSHOTS=docs/ui $(BIN)/python -m pytest tests/test_mlflow_ui_browser.py -q -rs
 
 clean:
 	rm -rf $(VENV) .pytest_cache
