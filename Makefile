@@ -7,7 +7,7 @@ PORT   ?= 5000
 export PATH := $(BIN):$(PATH)
 
 MPNET  := .sbert/all-mpnet-base-v2/config.json
-.PHONY: install sbert browser test test-fast repro repro-improvements bench mlflow-ui ui-screenshots clean
+.PHONY: install sbert browser test test-fast repro repro-improvements bench mlflow-ui ui-screenshots serve clean
 
 install: $(STAMP)
 
@@ -62,6 +62,13 @@ mlflow-ui: install
 # The README's pictures of the UI (docs/ui/*.png), taken by the browser test on a tiny project of its own.
 ui-screenshots: install browser
 	FORCELANG_UI_SCREENSHOTS=docs/ui $(BIN)/python -m pytest tests/test_mlflow_ui_browser.py -q -rs
+
+# A registered translator over HTTP (README: Serving a translator): POST /invocations on SERVE_PORT.
+MODEL      ?= DAE_S
+MODEL_URI  ?= models:/forcelang-$(MODEL)/latest
+SERVE_PORT ?= 5001
+serve: install
+	MLFLOW_TRACKING_URI=$${MLFLOW_TRACKING_URI:-sqlite:///$(CURDIR)/mlflow.db} $(BIN)/mlflow models serve -m '$(MODEL_URI)' --env-manager local --host 127.0.0.1 -p $(SERVE_PORT)
 
 clean:
 	rm -rf $(VENV) .pytest_cache
