@@ -215,12 +215,12 @@ def test_models_column_shows_the_model_the_train_stage_logged(ui, page, shots):
     open_experiment(page, ui)
     expand(page, baseline_name(page), f"train_b@{MODEL}")
     models = {row["name"]: row.get(MODELS_COLUMN, "") for row in run_table(page)}
-    assert REGISTERED_MODEL in models[f"train_b@{MODEL}"], models
-    assert all(REGISTERED_MODEL not in models[stage] for stage in STAGES - {f"train_b@{MODEL}"}), models
+    assert re.fullmatch(rf"{REGISTERED_MODEL}\s+v1", models[f"train_b@{MODEL}"]), models  # the first version
+    assert all(models[name] == "-" for name in models if name != f"train_b@{MODEL}"), models
 
     page.get_by_role("link", name=f"train_b@{MODEL}", exact=True).click()
-    page.get_by_text(re.compile(r"^Logged models \(1\)$")).wait_for()
-    assert page.get_by_role("link", name=REGISTERED_MODEL).first.is_visible()
+    page.get_by_text(re.compile(r"^Logged models \(1\)$")).wait_for()  # below the fold, under the params
+    assert page.get_by_role("link", name=REGISTERED_MODEL).first.is_visible()  # "Registered models", on the right
     screenshot(page, shots, "train-run")
 
 
