@@ -120,6 +120,7 @@ stages:
       - forcelang/sbert.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
+      - forcelang/pool.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/preprocess.py
@@ -152,6 +153,7 @@ stages:
       - forcelang/sbert.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
+      - forcelang/pool.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/preprocess.py

@@ -115,6 +115,12 @@ eval:
   settings: [in_distribution, ood_modifier, ood_direction]   # which experiments run (loso: see README)
   seed: 0                        # seeds the split generator
   workers: auto                  # parallel split workers per evaluation stage (auto = CPU cores); not a result param
+  backend: loky                  # where the splits run: loky (worker processes on this machine) | dask (a Dask cluster,
+                                 # eval.dask; README: Running the grid on a cluster); not a result param
+  dask:                          # eval.backend: dask; not result params
+    scheduler: ""                # tcp://HOST:PORT of a running `dask scheduler` | "": a LocalCluster of eval.workers
+                                 # processes on 127.0.0.1, started and stopped by each evaluation stage
+    connect_timeout: 10          # seconds to wait for the scheduler to answer, then for its first worker
   in_distribution:
     seeds: 30
     test_fraction: 0.1

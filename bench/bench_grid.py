@@ -30,9 +30,10 @@ import pandas as pd
 import typer
 
 from forcelang import io, metrics, sbert, vocab
-from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, resolve_workers, split_seed
+from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, split_seed
 from forcelang.models import declared, make_model, phrase_vectors, spec
 from forcelang.models.training import set_threads
+from forcelang.pool import resolve_workers
 from forcelang.splits import make_splits
 
 try:

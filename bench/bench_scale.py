@@ -32,8 +32,9 @@ import typer
 import yaml
 
 from forcelang import io
-from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, resolve_workers
+from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting
 from forcelang.models import declared, spec
+from forcelang.pool import resolve_workers
 from forcelang.simulate import simulate_study
 from forcelang.splits import make_splits
 

@@ -1,10 +1,12 @@
-"""Fit and score one model on every split of one setting: worker pool, per-split checkpoints, the stage's outputs.
+"""Fit and score one model on every split of one setting: the split tasks, per-split checkpoints, the stage's outputs.
 
 Where it sits: ``python -m stages.evaluate SETTING MODEL`` (the ``evaluate_{b,s}@(setting, model)`` stages) calls
-:func:`evaluate_setting` with the splits of ``<paths.splits>/<setting>.json``. For each split a worker process trains
-``MODEL`` on the train rows (scaled units, seed from :func:`split_seed`), predicts the test rows both ways, maps the
-predicted impulses back to newton-seconds with each test trial's own participant ``scale`` and scores them with
-:func:`forcelang.metrics.score`. Outputs in ``<paths.eval>/<setting>/<MODEL>/``:
+:func:`evaluate_setting` with the splits of ``<paths.splits>/<setting>.json``. For each split a worker
+(:mod:`forcelang.pool`: a loky process here or a Dask worker, ``eval.backend``) trains ``MODEL`` on the train rows
+(scaled units, seed from :func:`split_seed`), predicts the test rows both ways, maps the predicted impulses back to
+newton-seconds with each test trial's own participant ``scale``, scores them with :func:`forcelang.metrics.score`
+and returns it all; the stage's process writes each split's checkpoint as its result arrives, then the outputs in
+``<paths.eval>/<setting>/<MODEL>/``:
 
 - ``splits.parquet``: setting, split, held_out, model, metric, value — the mean of each metric over a split's test
   trials (5 rows per split);
@@ -43,6 +45,7 @@ import hashlib
 import json
 import os
 import re
+import socket
 import sys
 import time
 import zipfile
@@ -58,6 +61,7 @@ from forcelang import io, metrics
 from forcelang.models import declared, make_model, spec, train_settings
 from forcelang.models.training import resolve_precision, set_threads
 from forcelang.phrases import BinaryVector, PhraseTable
+from forcelang.pool import Pool
 from forcelang.progress import bar
 
 CHECKPOINTS = "checkpoints"
@@ -156,10 +160,15 @@ def _positions(data: dict[str, Any], rows: Sequence[int], name: str) -> np.ndarr
     return pos
 
 
-def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
-    """Train on one split's train rows, score its test rows, write its checkpoint; runs inside a worker."""
+def fit_and_score(task: Mapping[str, Any], data: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Train on one split's train rows and score its test rows; runs inside a worker and writes nothing. Returns the
+    split's checkpoint, ``arrays`` (the npz's) and ``record`` (the json's but the npz's sha256), for the stage's
+    process to write (:func:`save_checkpoint`). ``data``: the loaded inputs (a Dask worker is sent them), else read
+    from ``task["inputs"]`` once per process."""
+    _check_code(task["code"])
     set_threads(int(task["params"]["train"]["threads"]))
-    data = _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
+    if data is None:
+        data = _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
     split = task["split"]
     train = _positions(data, split["train"], split["name"])
     test = _positions(data, split["test"], split["name"])
@@ -177,24 +186,44 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     true_impulse = data["impulse"][test].astype(np.float64) * scale
     scores = metrics.score(pred_impulse=pred_impulse, true_impulse=true_impulse, pred_phrases=pred_phrases,
                            true_phrases=true_phrases, table=data["words"])
-    folder = Path(task["checkpoints"])
-    stem = checkpoint_stem(split["name"])
-    (folder / f"{stem}.json").unlink(missing_ok=True)  # an old json never vouches for the new npz
-    io.save_npz(
-        folder / f"{stem}.npz",
-        row=np.asarray(split["test"], dtype=np.int64),
-        impulse=pred_impulse.astype(np.float32),
-        pred_modifier=np.array([m for m, _ in pred_phrases], dtype=str),
-        pred_direction=np.array([d for _, d in pred_phrases], dtype=str),
+    arrays = {
+        "row": np.asarray(split["test"], dtype=np.int64),
+        "impulse": pred_impulse.astype(np.float32),
+        "pred_modifier": np.array([m for m, _ in pred_phrases], dtype=str),
+        "pred_direction": np.array([d for _, d in pred_phrases], dtype=str),
         **{m: scores[m].to_numpy() for m in metrics.METRICS},
-    )
-    io.write_json(folder / f"{stem}.json", {
+    }
+    record = {
         "key": task["key"], "name": split["name"], "held_out": split["held_out"], "model": task["model"],
         "seed": task["seed"], "n_train": len(train), "n_test": len(test), "fit_seconds": round(fit_seconds, 3),
         "precision": model.params.get("precision") if hasattr(model, "params") else None,  # as resolved here
-        "npz_sha256": io.file_sha256(folder / f"{stem}.npz"),
-    })
-    return {"name": split["name"], "fit_seconds": fit_seconds}
+    }
+    return {"arrays": arrays, "record": record}
+
+
+def save_checkpoint(folder: Path, result: Mapping[str, Any]) -> None:
+    """Write a finished split's checkpoint from :func:`fit_and_score`'s result: the npz, then the json that vouches
+    for it (its sha256 included); each atomically, in the stage's process."""
+    record = result["record"]
+    stem = checkpoint_stem(record["name"])
+    (folder / f"{stem}.json").unlink(missing_ok=True)  # an old json never vouches for the new npz
+    io.save_npz(folder / f"{stem}.npz", **result["arrays"])
+    io.write_json(folder / f"{stem}.json", {**record, "npz_sha256": io.file_sha256(folder / f"{stem}.npz")})
+
+
+@functools.cache
+def _process_code_hash() -> str:
+    return code_hash()
+
+
+def _check_code(expected: str) -> None:
+    """A worker whose forcelang differs from the stage's (another machine, another checkout) would file results
+    under a key they do not match: refuse to fit."""
+    here = _process_code_hash()
+    if here != expected:
+        raise RuntimeError(f"worker on {socket.gethostname()} runs other forcelang code ({Path(__file__).parent}, "
+                           f"code hash {here[:12]}) than the stage ({expected[:12]}): install the stage's checkout "
+                           f"of forcelang there")
 
 
 CHECKPOINT_ARRAYS = ("row", "impulse", "pred_modifier", "pred_direction", *metrics.METRICS)
@@ -252,13 +281,6 @@ def _reusable(folder: Path, stem: str, key: str, test_rows: Sequence[int]) -> bo
     return True
 
 
-def resolve_workers(workers: int | str, n_tasks: int) -> int:
-    n = (os.cpu_count() or 1) if workers == "auto" else int(workers)
-    if n < 1:
-        raise ValueError(f"eval.workers must be 'auto' or >= 1, got {workers!r}")
-    return max(1, min(n, n_tasks))
-
-
 @dataclass
 class ProtocolProgress:
     """Where the whole protocol (every setting x model of ``eval.settings`` and ``models``) stands, for the
@@ -294,32 +316,22 @@ class ProtocolProgress:
         return f"protocol {self.done + stage_done}/{self.total} splits, ~{left / 60:.0f} min left"
 
 
-def _run_tasks(tasks: list[dict], *, workers: int, threads: int, desc: str, progress: bool,
-               protocol: ProtocolProgress | None = None) -> None:
+def _run_tasks(tasks: list[dict], *, pool: Pool, data: dict[str, Any] | None, folder: Path, desc: str,
+               progress: bool, protocol: ProtocolProgress | None = None) -> None:
+    """Fit every task on ``pool``, writing each split's checkpoint here as its result arrives (a killed stage keeps
+    every split that finished); ``data``: the loaded inputs to send to the workers, or None (they read the files)."""
     if not tasks:
         return
-    n = resolve_workers(workers, len(tasks))
     seconds: list[float] = []
-
-    def finished(pbar, result: Mapping[str, Any]) -> None:
-        seconds.append(float(result["fit_seconds"]))
-        if protocol is not None:
-            pbar.set_postfix_str(protocol.postfix(len(seconds), len(tasks) - len(seconds), float(np.mean(seconds)), n),
-                                 refresh=False)
-        pbar.update(1)
-
-    with bar(total=len(tasks), desc=desc, unit="split", disable=None if progress else True) as pbar:
-        if n == 1:
-            for task in tasks:
-                finished(pbar, fit_and_score(task))
-            return
-        from joblib import Parallel, delayed, parallel_config
-
-        # inner_max_num_threads caps OpenMP/MKL/BLAS threads in each loky worker (env vars set before import).
-        with parallel_config(backend="loky", inner_max_num_threads=threads):
-            results = Parallel(n_jobs=n, return_as="generator_unordered")(delayed(fit_and_score)(t) for t in tasks)
-            for result in results:
-                finished(pbar, result)
+    with pool.start(len(tasks)) as workers, \
+            bar(total=len(tasks), desc=desc, unit="split", disable=None if progress else True) as pbar:
+        for result in workers.imap_unordered(fit_and_score, tasks, data):
+            save_checkpoint(folder, result)
+            seconds.append(float(result["record"]["fit_seconds"]))
+            if protocol is not None:
+                pbar.set_postfix_str(protocol.postfix(len(seconds), len(tasks) - len(seconds),
+                                                      float(np.mean(seconds)), workers.slots), refresh=False)
+            pbar.update(1)
 
 
 def evaluate_setting(
@@ -335,8 +347,10 @@ def evaluate_setting(
     protocol: ProtocolProgress | None = None,
 ) -> EvalSummary:
     """Evaluate ``model`` (params section ``params[model]``) on ``splits`` of ``setting``; write ``out_dir``.
+    ``workers`` is ``eval.workers``; the splits run where ``eval.backend`` says (:class:`forcelang.pool.Pool`).
     ``protocol`` (the evaluate stages: :meth:`ProtocolProgress.scan`) adds the whole protocol's splits done and time
     left to the progress bar."""
+    pool = Pool.from_params(params, workers=workers)  # a mistyped eval.backend fails before any work
     sbert = spec(params, model).encoding == "sbert"
     if not splits:
         raise ValueError(f"splits: setting {setting!r} has no splits")
@@ -353,7 +367,6 @@ def evaluate_setting(
         index = pd.read_parquet(inputs.index, columns=["modifier", "direction"])
         phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
         binary = BinaryVector.from_params(params, phrases).config
-    threads = int(params["train"]["threads"])
     hashes = inputs.hashes()
     code = code_hash()
     stems = [checkpoint_stem(s["name"]) for s in splits]
@@ -362,6 +375,8 @@ def evaluate_setting(
 
     train = train_settings(params, model)
     summary = EvalSummary(precision=resolve_precision(train["precision"]) if "precision" in train else "none")
+    # `auto` resolved here, as the key has it: a worker on another machine's CPU would resolve it otherwise
+    task_params = {**params, "train": {**params["train"], "precision": resolve_precision(params["train"]["precision"])}}
     tasks = []
     for i, (split, stem) in enumerate(zip(splits, stems)):
         seed = split_seed(params[model].get("seed", 0), setting, i)  # SVM_KNN has no seed: it draws nothing
@@ -370,15 +385,17 @@ def evaluate_setting(
             summary.reused.append(split["name"])
             continue
         summary.fitted.append(split["name"])
-        tasks.append({"split": dict(split), "model": model, "params": dict(params), "seed": seed, "key": key,
-                      "binary": binary, "inputs": inputs, "hashes": hashes, "checkpoints": str(folder)})
+        tasks.append({"split": dict(split), "model": model, "params": task_params, "seed": seed, "key": key,
+                      "binary": binary, "inputs": inputs, "hashes": hashes, "code": code})
     keep = {f"{stem}{ext}" for stem in stems for ext in (".json", ".npz")}
     for stale in folder.iterdir():
         if stale.name not in keep:
             stale.unlink()
     if protocol is not None:
         protocol.done += len(summary.reused)
-    _run_tasks(tasks, workers=workers, threads=threads, desc=f"{setting}/{model}", progress=progress,
+    # Dask workers are sent the loaded inputs (they may be on machines without the files); loky's read them.
+    data = _load_data(inputs, tuple(sorted(hashes.items()))) if tasks and pool.backend == "dask" else None
+    _run_tasks(tasks, pool=pool, data=data, folder=folder, desc=f"{setting}/{model}", progress=progress,
                protocol=protocol)
     summary.split_means = write_outputs(setting, model, splits=splits, index_path=inputs.index, out_dir=out)
     return summary
