@@ -120,6 +120,7 @@ stages:
       - forcelang/sbert.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
+      - forcelang/pool.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/preprocess.py
@@ -155,6 +156,7 @@ stages:
       - forcelang/sbert.py
       - forcelang/evaluate.py
       - forcelang/metrics.py
+      - forcelang/pool.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/preprocess.py
