@@ -131,6 +131,7 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - train.device
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
@@ -162,6 +163,7 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - train.device
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true
@@ -188,6 +190,7 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - train.device
     outs:
       - ${paths.models}/${item.model}
 
@@ -213,6 +216,7 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
+      - train.device
     outs:
       - ${paths.models}/${item.model}
 

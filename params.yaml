@@ -109,6 +109,9 @@ train:
   random_draws: torch            # torch: nn.Dropout's bernoulli_ and uniform_ noise (authors' code) | lanes16:
                                  # dropout masks and noise factors from 16-bit lanes of 64-bit draws (p rounded to
                                  # 1/65536): same method, other draws, faster fits (README: Performance)
+  device: auto                   # auto: cuda where torch sees a CUDA device, else cpu | cpu | cuda (fails without one).
+                                 # Nets start from the CPU's init on every device; on cuda noise and dropout come from
+                                 # the GPU's generator (other draws than the CPU's), and auto precision means bf16 there
 
 # ---- experiments (SPEC §7) ----
 eval:

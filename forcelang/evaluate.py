@@ -56,7 +56,7 @@ import pandas as pd
 
 from forcelang import io, metrics
 from forcelang.models import declared, make_model, spec, train_settings
-from forcelang.models.training import resolve_precision, set_threads
+from forcelang.models.training import resolve_device, resolve_precision, set_threads
 from forcelang.phrases import BinaryVector, PhraseTable
 from forcelang.progress import bar
 
@@ -105,13 +105,14 @@ def split_key(
     binary: Mapping[str, Any] | None = None, code: str | None = None,
 ) -> str:
     """Hash of everything a split's result depends on: rows, the model's declaration and params section, the binary
-    vector, threads/precision, input contents and the package source (``code``, default :func:`code_hash`)."""
-    declared = spec(params, model)
+    vector, threads/precision/draws/device, input contents and the package source (``code``, default
+    :func:`code_hash`)."""
+    declared, train = spec(params, model), params["train"]
     payload = {
         "binary": binary, "train": split["train"], "test": split["test"], "model": model,
         "architecture": declared.architecture, "encoding": declared.encoding, "params": dict(params[model]),
-        "threads": params["train"]["threads"], "precision": resolve_precision(params["train"]["precision"]),
-        "random_draws": params["train"]["random_draws"],
+        "threads": train["threads"], "precision": resolve_precision(train["precision"], train["device"]),
+        "random_draws": train["random_draws"], "device": resolve_device(train["device"]),
         "inputs": dict(sorted(hashes.items())), "seed": seed, "code": code if code is not None else code_hash(),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
@@ -130,6 +131,7 @@ class EvalSummary:
     reused: list[str] = field(default_factory=list)
     split_means: pd.DataFrame | None = None
     precision: str = "none"  # what the fits ran in (train.precision resolved here); none: a model with no torch
+    device: str = "none"  # where they ran (train.device resolved here); none: a model with no torch
 
 
 @functools.lru_cache(maxsize=2)
@@ -192,6 +194,7 @@ def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
         "key": task["key"], "name": split["name"], "held_out": split["held_out"], "model": task["model"],
         "seed": task["seed"], "n_train": len(train), "n_test": len(test), "fit_seconds": round(fit_seconds, 3),
         "precision": model.params.get("precision") if hasattr(model, "params") else None,  # as resolved here
+        "device": getattr(model, "device_", None),  # where a neural model's fit ran
         "npz_sha256": io.file_sha256(folder / f"{stem}.npz"),
     })
     return {"name": split["name"], "fit_seconds": fit_seconds}
@@ -361,7 +364,9 @@ def evaluate_setting(
         raise ValueError(f"splits: setting {setting!r} has duplicate split names")
 
     train = train_settings(params, model)
-    summary = EvalSummary(precision=resolve_precision(train["precision"]) if "precision" in train else "none")
+    summary = EvalSummary(
+        precision=resolve_precision(train["precision"], train.get("device", "cpu")) if "precision" in train else "none",
+        device=resolve_device(train["device"]) if "device" in train else "none")
     tasks = []
     for i, (split, stem) in enumerate(zip(splits, stems)):
         seed = split_seed(params[model].get("seed", 0), setting, i)  # SVM_KNN has no seed: it draws nothing

@@ -43,6 +43,8 @@ AUTHORS_CODE: dict[str, Any] = {
     "DAE_B.ce_scale": "vector_mean",
     "train.precision": "fp32",
     "train.random_draws": "torch",                  # nn.Dropout
+    "train.device": "auto",                          # globals.DEVICE = cpu: auto is the CPU where torch sees no CUDA
+                                                     # device (the report names the device the fits ran on)
 }
 
 

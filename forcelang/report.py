@@ -223,22 +223,25 @@ def _cell(stats: Mapping[str, Any], bold: bool) -> str:
     return f"**{text}**" if bold else text
 
 
-def fit_precisions(eval_dir: str | os.PathLike) -> list[str]:
+def fit_precisions(eval_dir: str | os.PathLike, field: str = "precision") -> list[str]:
     """The precisions the neural fits ran in (``train.precision: auto`` resolves per machine), from the splits'
-    checkpoint records ``<eval_dir>/<setting>/<model>/checkpoints/<split>.json``."""
-    found = {io.read_json(f).get("precision") for f in Path(eval_dir).glob("*/*/checkpoints/*.json")}
+    checkpoint records ``<eval_dir>/<setting>/<model>/checkpoints/<split>.json``; ``field="device"``: the devices
+    they ran on (``train.device: auto``)."""
+    found = {io.read_json(f).get(field) for f in Path(eval_dir).glob("*/*/checkpoints/*.json")}
     return sorted(p for p in found if p)
 
 
 def configuration(params: Mapping[str, Any], encoders: Mapping[str, str],
-                  precisions: Sequence[str] = ()) -> list[str]:
+                  precisions: Sequence[str] = (), devices: Sequence[str] = ()) -> list[str]:
     """The report's statement of what produced it: data, encoders, and every departure from the authors' code."""
     ran = f" (the fits ran in {', '.join(precisions)})" if precisions else ""
+    ran_on = f" (the fits ran on {', '.join(devices)})" if devices else ""
     lines = ["## Configuration", "",
              f"- data: `{params['data']['raw_dir']}`, procedures {', '.join(params['data']['procedures'])}",
              f"- phrase encoder of the *_S models (`embed.sbert_model`): {encoders['phrase']}",
              f"- metric encoder of ModSim / DirSim (`metrics.sbert_model`): {encoders['metric']}",
-             f"- training precision (`train.precision`): {params['train']['precision']}{ran}"]
+             f"- training precision (`train.precision`): {params['train']['precision']}{ran}",
+             f"- training device (`train.device`): {params['train']['device']}{ran_on}"]
     departures = faithful.deviations(params)
     if not departures:
         lines.append("- every other param as the authors' released code (SPEC §9): this is the paper's configuration")
@@ -335,7 +338,8 @@ def write_report(
     io.write_parquet(out / "results.parquet", results)
     io.write_json(out / "metrics.json", summary)
     io.write_csv(out / "examples.csv", pd.concat(example_tables, ignore_index=True))
-    config = [] if params is None or encoders is None else configuration(params, encoders, fit_precisions(eval_dir))
+    config = [] if params is None or encoders is None else configuration(
+        params, encoders, fit_precisions(eval_dir), fit_precisions(eval_dir, "device"))
     cycles = pd.read_csv(roundtrip_path) if roundtrip_path is not None else None
     io.write_text(out / "README.md", readme(summary, lead, figures, n_splits, config=config, cycles=cycles))
     return summary

@@ -39,7 +39,8 @@ def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
         )
         log_setting(run, setting, model, summary.split_means, [s["name"] for s in splits[setting]])
         run.set_tags({"setting": setting, "model": model, "splits_fitted": str(len(summary.fitted)),
-                      "splits_reused": str(len(summary.reused)), "precision": summary.precision})
+                      "splits_reused": str(len(summary.reused)), "precision": summary.precision,
+                      "device": summary.device})
 
 
 def log_setting(run: tracking.StageRun, setting: str, model: str, split_means, order: list[str]) -> None:

@@ -3,7 +3,8 @@
 
 In: ``paths.profiles`` (``impulse``), ``paths.index`` (the phrase labels, row ``i`` describing profile ``i``), and
 for the SBERT models ``paths.phrase_embeddings``; params ``<MODEL>``, ``binary`` (binary models) and ``train``
-(``threads``, ``precision``). Out: ``<paths.models>/<MODEL>/`` (``config.json`` + weights), written atomically.
+(``threads``, ``precision``, ``random_draws``, ``device``: the one fit runs there). Out: ``<paths.models>/<MODEL>/``
+(``config.json`` + weights), written atomically.
 These are the models the ``translate`` / ``describe`` commands load.
 """
 
@@ -39,8 +40,8 @@ def main(model: str = typer.Argument(..., help="a model params.yaml declares und
         if hasattr(translator, "loss_"):  # the neural models' last full-batch training loss
             metrics["final_loss"] = translator.loss_
         run.log_metrics(metrics)
-        if "precision" in translator.params:  # the neural models: train.precision as resolved on this machine
-            run.set_tags({"precision": translator.params["precision"]})
+        if "precision" in translator.params:  # the neural models: train.precision / train.device as resolved here
+            run.set_tags({"precision": translator.params["precision"], "device": translator.device_})
         run.log_artifacts(out, artifact_path=f"models/{model}")
         typer.echo(f"train@{model}: fitted on {len(phrases)} trials -> {out}")
 

@@ -90,7 +90,7 @@ def phrase_vectors(params: Mapping[str, Any], name: str, data_phrases: Sequence[
     return PhraseTable.from_npz(phrase_table)
 
 
-TRAIN_KEYS = ("precision", "random_draws")  # what a neural model takes from params.yaml's `train`, not its section
+TRAIN_KEYS = ("precision", "random_draws", "device")  # what a neural model takes from params.yaml's `train`
 
 
 def train_settings(params: Mapping[str, Any], name: str) -> dict[str, Any]:
@@ -103,9 +103,9 @@ def train_settings(params: Mapping[str, Any], name: str) -> dict[str, Any]:
 def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVectors,
                seed: int | None = None) -> Translator:
     """An unfitted model ``name`` from its params section, ``train.precision`` (the model resolves ``auto`` on this
-    machine, :func:`~forcelang.models.training.resolve_precision`) and ``train.random_draws`` for the neural ones,
-    and its phrase vectors (:func:`phrase_vectors`). ``seed`` overrides the section's ``seed`` (one seed per
-    evaluation split).
+    machine, :func:`~forcelang.models.training.resolve_precision`), ``train.random_draws`` and ``train.device``
+    (resolved when it fits) for the neural ones, and its phrase vectors (:func:`phrase_vectors`). ``seed`` overrides
+    the section's ``seed`` (one seed per evaluation split).
 
     The section must hold exactly the hyperparameters its architecture takes (``lambda`` is spelled ``lambda_`` in
     Python): a missing or unknown key is a ``ValueError`` naming it.

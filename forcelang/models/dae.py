@@ -52,7 +52,7 @@ def info_nce(z_f: torch.Tensor, z_p: torch.Tensor, *, temperature: float) -> tor
     """Symmetric InfoNCE (the authors' code): cross-entropy of the cosine-similarity matrix / temperature against
     the diagonal, force -> phrase and phrase -> force, averaged."""
     f, p = F.normalize(z_f, dim=1), F.normalize(z_p, dim=1)
-    labels = torch.arange(len(f))
+    labels = torch.arange(len(f), device=f.device)
     # p @ f.T rather than (f @ p.T).T: softmax of a transposed matrix copies it first, which costs more.
     return 0.5 * (F.cross_entropy(f @ p.T / temperature, labels) + F.cross_entropy(p @ f.T / temperature, labels))
 
@@ -79,7 +79,7 @@ class DAE(base.Translator):
     def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[int], latent_dim: int,
                  dropout: float, dropout_nets: str, epochs: int, lr: float, noise: float, k_r: float, k_z: float,
                  k_t: float, contrastive: str, temperature: float, margin: float, lambda_: float,
-                 margin_sign: float, seed: int, precision: str, random_draws: str = "torch",
+                 margin_sign: float, seed: int, precision: str, random_draws: str = "torch", device: str = "cpu",
                  ce_scale: str | None = None) -> None:
         if contrastive not in CONTRASTIVE:
             raise ValueError(f"{name}.contrastive must be one of {CONTRASTIVE}, got {contrastive!r}")
@@ -91,8 +91,8 @@ class DAE(base.Translator):
                            k_r=float(k_r), k_z=float(k_z), k_t=float(k_t), contrastive=contrastive,
                            temperature=float(temperature), margin=float(margin), lambda_=float(lambda_),
                            margin_sign=float(margin_sign), seed=int(seed),
-                           precision=training.resolve_precision(precision), random_draws=random_draws,
-                           ce_scale=ce_scale)
+                           precision=training.resolve_precision(precision, device), random_draws=random_draws,
+                           device=training.check_device(device), ce_scale=ce_scale)
         self.codec = phrase_codec(phrase_vectors, ce_scale)
 
     def _nets(self, force_dim: int) -> DAENets:

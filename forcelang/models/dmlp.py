@@ -42,7 +42,7 @@ class DMLP(base.Translator):
     def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[int],
                  activation_force_to_phrase: str, dropout_force_to_phrase: float, dropout_phrase_to_force: float,
                  epochs: int, lr: float, noise: float, seed: int, precision: str, random_draws: str = "torch",
-                 ce_scale: str | None = None) -> None:
+                 device: str = "cpu", ce_scale: str | None = None) -> None:
         if activation_force_to_phrase not in training.ACTIVATIONS:
             raise ValueError(f"{name}.activation_force_to_phrase must be one of {', '.join(training.ACTIVATIONS)}, "
                              f"got {activation_force_to_phrase!r}")
@@ -50,8 +50,9 @@ class DMLP(base.Translator):
         self.params = dict(hidden=[int(h) for h in hidden], activation_force_to_phrase=activation_force_to_phrase,
                            dropout_force_to_phrase=float(dropout_force_to_phrase),
                            dropout_phrase_to_force=float(dropout_phrase_to_force), epochs=int(epochs), lr=float(lr),
-                           noise=float(noise), seed=int(seed), precision=training.resolve_precision(precision),
-                           random_draws=random_draws, ce_scale=ce_scale)
+                           noise=float(noise), seed=int(seed),
+                           precision=training.resolve_precision(precision, device), random_draws=random_draws,
+                           device=training.check_device(device), ce_scale=ce_scale)
         self.codec = phrase_codec(phrase_vectors, ce_scale)
 
     def _nets(self, force_dim: int) -> DMLPNets:

@@ -39,7 +39,9 @@ def test_nets_are_the_authors_mlps(name: str) -> None:
     assert [m.out_features for m in p2f if isinstance(m, torch.nn.Linear)] == [512, 128, 768]
     # force -> phrase: SiLU without dropout; phrase -> force: ReLU + Dropout(0.1) after both hidden layers
     assert [type(m).__name__ for m in f2p] == ["Linear", "SiLU", "Linear", "SiLU", "Linear"]
-    assert [type(m).__name__ for m in p2f] == ["Linear", "ReLU", "Dropout", "Linear", "ReLU", "Dropout", "Linear"]
+    # (an nn.Dropout: training.BernoulliDropout, which is nn.Dropout on the CPU)
+    names = ["Dropout" if isinstance(m, torch.nn.Dropout) else type(m).__name__ for m in p2f]
+    assert names == ["Linear", "ReLU", "Dropout", "Linear", "ReLU", "Dropout", "Linear"]
 
 
 def test_translates_both_ways_better_than_chance() -> None:

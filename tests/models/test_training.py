@@ -8,8 +8,8 @@ import torch
 
 from conftest import repo_params, synthetic_study
 from forcelang.models import load_model, make_model, save_model
-from forcelang.models.training import (LaneDropout, fit_full_batch, mlp, multiplicative_noise, resolve_precision,
-                                       seeded, set_threads)
+from forcelang.models.training import (LaneDropout, fit_full_batch, mlp, multiplicative_noise, resolve_device,
+                                       resolve_precision, seeded, set_threads)
 from forcelang.phrases import BinaryVector
 
 
@@ -20,7 +20,8 @@ def one_thread() -> None:
 
 def test_mlp_puts_activation_and_dropout_after_hidden_layers_only() -> None:
     net = mlp([8, 4, 2], activation="silu", dropout=0.25)
-    assert [type(m).__name__ for m in net] == ["Linear", "SiLU", "Dropout", "Linear"]
+    assert [type(m).__name__ for m in net] == ["Linear", "SiLU", "BernoulliDropout", "Linear"]
+    assert isinstance(net[2], torch.nn.Dropout)  # nn.Dropout itself on the CPU
     assert [type(m).__name__ for m in mlp([8, 4, 4, 2])] == ["Linear", "ReLU", "Linear", "ReLU", "Linear"]
     with pytest.raises(ValueError, match="activation"):
         mlp([2, 2], activation="tanh")
@@ -98,6 +99,7 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_native_bf16(monkeypatch, 
     assert resolve_precision("fp32") == "fp32"
     params = repo_params(epochs=1)
     params["train"]["precision"] = "auto"
+    params["train"]["device"] = "cpu"  # auto would follow a GPU where there is one
     _, phrases = synthetic_study(repeats=1)
     model = make_model(params, "DMLP_B", phrase_vectors=BinaryVector.for_data("data_words", phrases))
     assert model.params["precision"] == expected  # what the fit runs in and what config.json records
@@ -151,3 +153,33 @@ def test_lane_noise_is_a_uniform_factor_around_one() -> None:
     assert 0.95 <= y.min().item() < 0.9502 and 1.0498 < y.max().item() <= 1.05
     assert abs(y.mean().item() - 1.0) < 1e-3
     assert abs(y.std().item() - 0.05 / 3 ** 0.5) < 1e-3  # the standard deviation of U(0.95, 1.05)
+
+
+def test_device_auto_is_the_cpu_here_and_cuda_without_a_gpu_fails_clearly(monkeypatch) -> None:
+    assert resolve_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == resolve_device("cpu") == "cpu"
+    with pytest.raises(ValueError, match=r"train.device: cuda, but torch .* sees no CUDA device on this machine"):
+        resolve_device("cuda")
+    with pytest.raises(ValueError, match="train.device must be one of auto, cpu, cuda"):
+        resolve_device("gpu")
+    # a model set to cuda is built (a model fitted on a GPU loads anywhere), but it does not fit here
+    params = repo_params(epochs=1)
+    params["train"]["device"] = "cuda"
+    impulse, phrases = synthetic_study(repeats=1)
+    model = make_model(params, "DMLP_B", phrase_vectors=BinaryVector.for_data("data_words", phrases))
+    with pytest.raises(ValueError, match="sees no CUDA device"):
+        model.fit(impulse, phrases)
+    params["train"]["device"] = "auto"
+    assert make_model(params, "DMLP_B", phrase_vectors=model.phrase_vectors).fit(impulse, phrases).device_ == "cpu"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == "cuda"
+
+
+def test_auto_precision_on_cuda_follows_the_gpu(monkeypatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)
+    assert resolve_precision("auto", "cuda") == resolve_precision("auto", "auto") == "bf16"
+    assert resolve_precision("fp32", "cuda") == "fp32"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: False)
+    assert resolve_precision("auto", "cuda") == "fp32"
