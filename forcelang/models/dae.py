@@ -15,7 +15,8 @@ Loss per epoch (full batch), :func:`dae_loss`: ``k_r L_rec + k_z L_con + k_t L_t
 ``z_f = E_f(x_f)``, ``z_p = E_p(x_p)``; ``err`` is the phrase codec's error (cross-entropy per slot or MSE,
 ``phrase_codecs.py``); ``L_con`` is symmetric InfoNCE (``contrastive: infonce``, the authors' code) or the paper's
 margin form (``contrastive: margin``, :func:`margin_contrastive`). Translation: force -> phrase is
-``D_p(E_f(x))``, phrase -> force is ``D_f(E_p(x))``, without dropout or noise.
+``D_p(E_f(x))``, phrase -> force is ``D_f(E_p(x))``, without dropout or noise. :meth:`DAE.split_losses` is the same
+loss for S splits trained together (``batched.py``), with :func:`split_info_nce` / :func:`split_margin_contrastive`.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forcelang.models import base, training
+from forcelang.models import base, batched, training
 from forcelang.models.phrase_codecs import phrase_codec
 from forcelang.vocab import Phrase
 
@@ -57,6 +58,21 @@ def info_nce(z_f: torch.Tensor, z_p: torch.Tensor, *, temperature: float) -> tor
     return 0.5 * (F.cross_entropy(f @ p.T / temperature, labels) + F.cross_entropy(p @ f.T / temperature, labels))
 
 
+def split_info_nce(z_f: torch.Tensor, z_p: torch.Tensor, rows: batched.Rows, *, temperature: float) -> torch.Tensor:
+    """(S,): :func:`info_nce` of each split's own rows of ``z_f``, ``z_p`` (S, R, L): the similarity matrices
+    (S, R, R) leave out the padding columns (-inf), and the padding rows weigh 0 (their label is a real column)."""
+    f, p = F.normalize(z_f, dim=2), F.normalize(z_p, dim=2)
+    s, r = rows.mask.shape
+    real = rows.mask.bool()
+    labels = torch.where(real, torch.arange(r, device=f.device), 0).reshape(-1)
+
+    def cross_entropy(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        logits = (a @ b.transpose(1, 2) / temperature).masked_fill(~real[:, None, :], float("-inf"))
+        return rows.sum(F.cross_entropy(logits.reshape(s * r, r), labels, reduction="none").reshape(s, r)) / rows.n
+
+    return 0.5 * (cross_entropy(f, p) + cross_entropy(p, f))
+
+
 def margin_contrastive(z_f: torch.Tensor, z_p: torch.Tensor, *, margin: float, lam: float,
                        sign: float = -1.0) -> torch.Tensor:
     """The paper's contrastive term: ``(1/n) sum_i [ ||z_f^i - z_p^i||^2 + sign * lam * sum_{j!=i}
@@ -71,6 +87,18 @@ def margin_contrastive(z_f: torch.Tensor, z_p: torch.Tensor, *, margin: float, l
     hinge = torch.clamp(margin - d2, min=0.0)
     negative = hinge.sum() - torch.diagonal(hinge).sum()
     return (torch.diagonal(d2).sum() + sign * lam * negative) / len(z_f)
+
+
+def split_margin_contrastive(z_f: torch.Tensor, z_p: torch.Tensor, rows: batched.Rows, *, margin: float, lam: float,
+                             sign: float = -1.0) -> torch.Tensor:
+    """(S,): :func:`margin_contrastive` of each split's own rows of ``z_f``, ``z_p`` (S, R, L): the (S, R, R)
+    distances count only pairs of two real rows."""
+    d2 = (z_f.square().sum(2, keepdim=True) + z_p.square().sum(2)[:, None, :]
+          - 2.0 * z_f @ z_p.transpose(1, 2)).clamp(min=0.0)
+    hinge = torch.clamp(margin - d2, min=0.0)
+    pairs = rows.mask[:, :, None] * rows.mask[:, None, :]
+    negative = (hinge * pairs).sum((1, 2)) - rows.sum(torch.diagonal(hinge, dim1=1, dim2=2))
+    return (rows.sum(torch.diagonal(d2, dim1=1, dim2=2)) + sign * lam * negative) / rows.n
 
 
 class DAE(base.Translator):
@@ -120,6 +148,25 @@ class DAE(base.Translator):
         l_rec = F.mse_loss(rec_f, x_f) + self.codec.error(rec_p, t_p)
         l_trans = F.mse_loss(trans_f, x_f) + self.codec.error(trans_p, t_p)
         return p["k_r"] * l_rec + p["k_t"] * l_trans + p["k_z"] * self._contrastive(z_f.float(), z_p.float())
+
+    def split_losses(self, nets: batched.StackedNets, batch: batched.SplitBatch) -> torch.Tensor:
+        """(S,): :meth:`dae_loss` of each split of ``batch`` on its own rows, drawing from its own generator; each
+        decoder runs on the per-split stacked ``[z_f; z_p]`` rows (``rows.stack``), as in :meth:`dae_loss`."""
+        p, rows, x_f, t_p = self.params, batch.rows, batch.x_f, batch.t_p
+        z_f = nets.force_encoder(rows.noise(x_f, p["noise"], p["random_draws"]), rows)
+        z_p = nets.phrase_encoder(batch.x_p, rows)
+        both = rows.doubled()
+        rec_f, trans_f = rows.unstack(nets.force_decoder(rows.stack(z_f, z_p), both).float())
+        rec_p, trans_p = rows.unstack(nets.phrase_decoder(rows.stack(z_p, z_f), both).float())
+        l_rec = batched.split_mse(rec_f, x_f, rows) + self.codec.split_errors(rec_p, t_p, rows)
+        l_trans = batched.split_mse(trans_f, x_f, rows) + self.codec.split_errors(trans_p, t_p, rows)
+        z_f, z_p = z_f.float(), z_p.float()
+        if p["contrastive"] == "infonce":
+            contrastive = split_info_nce(z_f, z_p, rows, temperature=p["temperature"])
+        else:
+            contrastive = split_margin_contrastive(z_f, z_p, rows, margin=p["margin"], lam=p["lambda_"],
+                                                   sign=p["margin_sign"])
+        return p["k_r"] * l_rec + p["k_t"] * l_trans + p["k_z"] * contrastive
 
     def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "DAE":
         return training.fit_translator(self, impulse, phrases, self.dae_loss, progress=progress)

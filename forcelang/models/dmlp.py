@@ -10,6 +10,7 @@ Loss per epoch (full batch), :meth:`DMLP.dmlp_loss`: ``err(force_to_phrase(noisy
 mse(phrase_to_force(x_p), x_f)``; ``err`` is the phrase codec's error (``phrase_codecs.py``) and the force inputs are
 multiplied by ``U(1 - noise, 1 + noise)`` each epoch. Both nets train in one loop on the sum of their losses, which
 is the same as training them apart: they share no parameter and Adam's update is per parameter.
+:meth:`DMLP.split_losses` is the same loss for S splits trained together (``batched.py``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forcelang.models import base, training
+from forcelang.models import base, batched, training
 from forcelang.models.phrase_codecs import phrase_codec
 from forcelang.vocab import Phrase
 
@@ -67,6 +68,14 @@ class DMLP(base.Translator):
         phrase_out = nets.force_to_phrase(training.multiplicative_noise(x_f, p["noise"], p["random_draws"])).float()
         force_out = nets.phrase_to_force(x_p).float()  # bf16 autocast outputs back to fp32
         return self.codec.error(phrase_out, t_p) + F.mse_loss(force_out, x_f)
+
+    def split_losses(self, nets: batched.StackedNets, batch: batched.SplitBatch) -> torch.Tensor:
+        """(S,): :meth:`dmlp_loss` of each split of ``batch`` on its own rows, drawing from its own generator."""
+        p, rows = self.params, batch.rows
+        noisy = rows.noise(batch.x_f, p["noise"], p["random_draws"])
+        phrase_out = nets.force_to_phrase(noisy, rows).float()
+        force_out = nets.phrase_to_force(batch.x_p, rows).float()
+        return self.codec.split_errors(phrase_out, batch.t_p, rows) + batched.split_mse(force_out, batch.x_f, rows)
 
     def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "DMLP":
         return training.fit_translator(self, impulse, phrases, self.dmlp_loss, progress=progress)

@@ -9,6 +9,10 @@ and never branch on the encoding themselves.
   two slots' cross-entropies summed and divided by the vector length) or ``slot_sum`` (the two slots'
   cross-entropies summed, each a mean over the n trials); decoded by the argmax of each slot.
 - sbert: the table's vectors of the phrases' renderings, scored by MSE, decoded to the nearest MVV phrase.
+
+``split_errors`` is ``error`` for S splits at once (the batched trainer, ``batched.py``): outputs and targets padded
+to (S, R, ...), ``rows`` a ``batched.Rows`` (``rows.sum`` sums each split's own rows, ``rows.n`` their counts); it
+returns (S,), split s's ``error`` of its own rows.
 """
 
 from __future__ import annotations
@@ -49,6 +53,16 @@ class BinaryCodec:
         picked = probs.gather(2, targets.reshape(n, 2, 1))  # the only non-zero entries of the one-hot Y
         return -torch.log(picked + 1e-9).sum() / (n * self.dim)
 
+    def split_errors(self, logits: torch.Tensor, targets: torch.Tensor, rows) -> torch.Tensor:
+        """:meth:`error` per split: ``logits`` (S, R, 2W), ``targets`` int64 (S, R, 2) -> (S,)."""
+        s, r = logits.shape[:2]
+        if self.ce_scale == "slot_sum":
+            ce = F.cross_entropy(logits.reshape(s * r * 2, -1), targets.reshape(-1), reduction="none")
+            return 2.0 * rows.sum(ce.reshape(s, r, 2)) / (2.0 * rows.n)
+        probs = F.softmax(logits.reshape(s, r, 2, self.vector.size), dim=-1)
+        picked = probs.gather(3, targets.reshape(s, r, 2, 1))
+        return -rows.sum(torch.log(picked + 1e-9)) / (rows.n * self.dim)
+
     def decode(self, output: np.ndarray) -> list[Phrase]:
         return self.vector.decode(output)
 
@@ -78,6 +92,10 @@ class SbertCodec:
 
     def error(self, output: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         return F.mse_loss(output, targets)
+
+    def split_errors(self, output: torch.Tensor, targets: torch.Tensor, rows) -> torch.Tensor:
+        """:meth:`error` per split: ``output``, ``targets`` (S, R, D) -> (S,)."""
+        return rows.sum((output - targets).square()) / (rows.n * self.dim)
 
     def decode(self, output: np.ndarray) -> list[Phrase]:
         return self.table.nearest(output)

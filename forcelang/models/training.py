@@ -165,6 +165,14 @@ def resolve_device(setting: str) -> str:
     return setting
 
 
+def resolve_batched(setting: str | bool, device: str) -> bool:
+    """Whether an evaluation stage fits a model's splits together (``batched.py``) for ``train.batched`` =
+    ``setting`` on the resolved ``device``: ``auto`` is on for ``cuda``, off for ``cpu``."""
+    if setting != "auto" and not isinstance(setting, bool):
+        raise ValueError(f"train.batched must be auto, true or false, got {setting!r}")
+    return device == "cuda" if setting == "auto" else bool(setting)
+
+
 def native_bf16() -> str | None:
     """The CPU feature that runs bfloat16 matmuls natively (``"AMX"``, ``"AVX512-BF16"``), or None: without one,
     oneDNN emulates bf16 and a bf16 fit is far slower than fp32 (measured on an AVX2-only AMD EPYC: a 378x768 @

@@ -8,8 +8,8 @@ import torch
 
 from conftest import repo_params, synthetic_study
 from forcelang.models import load_model, make_model, save_model
-from forcelang.models.training import (LaneDropout, fit_full_batch, mlp, multiplicative_noise, resolve_device,
-                                       resolve_precision, seeded, set_threads)
+from forcelang.models.training import (LaneDropout, fit_full_batch, mlp, multiplicative_noise, resolve_batched,
+                                       resolve_device, resolve_precision, seeded, set_threads)
 from forcelang.phrases import BinaryVector
 
 
@@ -174,6 +174,13 @@ def test_device_auto_is_the_cpu_here_and_cuda_without_a_gpu_fails_clearly(monkey
     assert make_model(params, "DMLP_B", phrase_vectors=model.phrase_vectors).fit(impulse, phrases).device_ == "cpu"
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert resolve_device("auto") == "cuda"
+
+
+def test_batched_is_on_for_cuda_only_unless_set() -> None:
+    assert resolve_batched("auto", "cuda") and not resolve_batched("auto", "cpu")
+    assert resolve_batched(True, "cpu") and not resolve_batched(False, "cuda")
+    with pytest.raises(ValueError, match="train.batched must be auto, true or false"):
+        resolve_batched("yes", "cpu")
 
 
 def test_auto_precision_on_cuda_follows_the_gpu(monkeypatch) -> None:

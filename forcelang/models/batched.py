@@ -1,0 +1,252 @@
+"""The batched trainer (``train.batched``): S fits of one neural model, one per split, trained together as one
+stacked model, each split ending as its own separate fit (:func:`~forcelang.models.training.fit_translator`) would.
+
+Where it sits: an evaluation stage with the batched path on (``forcelang.evaluate``) builds one model per missing
+split (their seeds differ) and calls :func:`fit_together`; a model class takes part by having a method
+``split_losses(nets, batch)`` (``dmlp.py``, ``dae.py``) that returns its separate fit's loss for every split, shape
+(S,), each over that split's own rows. Afterwards each model holds its own nets (the stacked weights unstacked, on
+the CPU) and predicts, saves and loads exactly like a model fitted alone.
+
+How it reproduces the separate fit of each split:
+
+- init: split s's nets are built by ``model._nets`` under ``seeded(seed_s)``, as in its separate fit, then stacked:
+  the s-th ``nn.Linear`` weights of the S nets become one weight (S, out, in) and bias (S, out), run by ``baddbmm``.
+- random draws: right after split s's init, the generator's state is taken into a generator of split s's own
+  (:func:`~forcelang.models.training.draw_generator`, on the training device). Each of split s's draws (the input
+  noise, then every dropout mask in forward order, each epoch) comes from it, by the same call on the same shape as
+  in the separate fit, so it is the same numbers.
+- rows: the S training sets are padded to the largest, R rows: ``x_f`` (S, R, F), ``x_p`` (S, R, P); split s's rows
+  are its first n_s (:class:`Rows`). Every loss term sums over the split's own rows and divides by its own count
+  (:meth:`Rows.sum`), so padding changes nothing. The DAE decoders' stacked batch ``[z_f; z_p]`` is packed per split
+  as its 2 n_s rows, then padding (:meth:`Rows.stack`), as the separate fit stacks it.
+- optimiser: the objective is the sum of the S losses, so split s's weights get the gradient of split s's loss only.
+  Adam is element-wise and every split shares lr, betas, eps and one step per epoch, so one fused Adam over the
+  stacked tensors keeps each split's own moments: the update of S separate Adams.
+
+What differs is the order of the arithmetic (batched matmuls, padded reductions): predictions agree to float
+rounding (the tests: within 1e-5 after a short fit), not bit for bit, so ``train.batched`` is a result param, as
+``train.threads`` is. The per-split loops over the draws keep each split's calls as its separate fit makes them;
+they launch S small kernels per draw, which a GPU absorbs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from forcelang.models import training
+from forcelang.vocab import Phrase
+
+
+@dataclass(frozen=True)
+class Rows:
+    """Where S splits' rows lie in a padded (S, R, ...) batch, and what draws each split's random numbers: split s's
+    rows are its first ``counts[s]``, in the order of its separate fit; ``generators[s]`` is its generator."""
+
+    counts: tuple[int, ...]
+    generators: tuple[torch.Generator, ...]
+    mask: torch.Tensor  # (S, R) float32: 1 on a split's own rows, 0 on padding
+    n: torch.Tensor  # (S,) float32: the counts
+
+    @classmethod
+    def of(cls, counts: Sequence[int], generators: Sequence[torch.Generator], *, device: str,
+           size: int | None = None) -> "Rows":
+        size = max(counts) if size is None else size
+        n = torch.tensor(list(counts), dtype=torch.float32, device=device)
+        mask = (torch.arange(size, device=device) < n[:, None]).float()
+        return cls(tuple(int(c) for c in counts), tuple(generators), mask, n)
+
+    @property
+    def size(self) -> int:
+        """R, the padded row count."""
+        return self.mask.shape[1]
+
+    def sum(self, values: torch.Tensor) -> torch.Tensor:
+        """(S,): each split's sum of ``values`` (S, R, ...) over its own rows (padding rows weigh 0)."""
+        mask = self.mask.reshape(*self.mask.shape, *[1] * (values.dim() - 2))
+        return (values * mask).flatten(1).sum(1)
+
+    # ---- the draws, each split's from its generator, by the calls of training.py on the split's own rows
+    def noise(self, x: torch.Tensor, level: float, random_draws: str) -> torch.Tensor:
+        """``training.multiplicative_noise`` of every split's rows of ``x`` (S, R, F)."""
+        if level <= 0:
+            return x
+        factor = torch.zeros_like(x)
+        for s, (count, generator) in enumerate(zip(self.counts, self.generators)):
+            factor[s, :count] = training.noise_factor((count, *x.shape[2:]), level, random_draws, dtype=x.dtype,
+                                                      device=x.device, generator=generator)
+        return x * factor
+
+    def dropout(self, x: torch.Tensor, module: nn.Dropout) -> torch.Tensor:
+        """``module(x)`` (a :class:`~forcelang.models.training.BernoulliDropout` or ``LaneDropout`` in training
+        mode) of every split's rows of ``x`` (S, R, d), in the module's own arithmetic."""
+        p = module.p
+        if isinstance(module, training.LaneDropout):
+            keep = torch.zeros(x.shape, dtype=torch.bool, device=x.device)
+            for s, (count, generator) in enumerate(zip(self.counts, self.generators)):
+                lanes = training.lanes16((count, *x.shape[2:]), device=x.device, generator=generator)
+                keep[s, :count] = lanes >= training.lane_threshold(p)
+            return x * keep * (1.0 / (1.0 - p))
+        noise = torch.zeros_like(x)  # nn.Dropout on the CPU: x * empty_like(x).bernoulli_(1 - p).div_(1 - p)
+        for s, (count, generator) in enumerate(zip(self.counts, self.generators)):
+            noise[s, :count].bernoulli_(1.0 - p, generator=generator)
+        return x * noise.div_(1.0 - p)
+
+    # ---- the DAE decoders' stacked batch
+    def doubled(self) -> "Rows":
+        """The rows of :meth:`stack`'s (S, 2R, ...) batch: split s's first 2 n_s, drawn by the same generators."""
+        return Rows.of([2 * c for c in self.counts], self.generators, device=self.mask.device, size=2 * self.size)
+
+    def stack(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+        """(S, 2R, d): split s's rows of ``first`` then its rows of ``second`` (both (S, R, d)), then padding: the
+        separate fit's ``torch.cat([first, second])`` in each split's first 2 n_s rows."""
+        size = self.size
+        i = torch.arange(2 * size, device=self.mask.device)
+        n = self.n.long()[:, None]
+        index = torch.where(i < n, i, torch.where(i < 2 * n, size + i - n, 0))  # padding rows copy row 0
+        return torch.take_along_dim(torch.cat([first, second], 1), index[..., None], dim=1)
+
+    def unstack(self, both: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The inverse of :meth:`stack` on an output (S, 2R, d): its rows from ``first`` and from ``second``, each
+        (S, R, d) with split s's in its first n_s rows (the separate fit's ``split(n)``)."""
+        size = self.size
+        index = (self.n.long()[:, None] + torch.arange(size, device=self.mask.device)).clamp(max=2 * size - 1)
+        return both[:, :size], torch.take_along_dim(both, index[..., None], dim=1)
+
+
+class StackedMLP(nn.Module):
+    """S nets of one :func:`~forcelang.models.training.mlp` structure as one module: each ``nn.Linear`` becomes a
+    weight (S, out, in) and a bias (S, out), split s's at index s; activations and dropout act on (S, R, d)."""
+
+    def __init__(self, nets: Sequence[nn.Sequential]) -> None:
+        super().__init__()
+        shapes = {tuple((type(m), getattr(m, "weight", torch.empty(0)).shape) for m in net) for net in nets}
+        if len(shapes) != 1:
+            raise ValueError("batched: the nets of the splits differ in structure (one model's params, seeds aside)")
+        self.weight, self.bias = nn.ParameterList(), nn.ParameterList()
+        self.steps: list[int | nn.Module] = []  # an index into weight/bias, or the activation / dropout module
+        for modules in zip(*nets):
+            if isinstance(modules[0], nn.Linear):
+                self.weight.append(nn.Parameter(torch.stack([m.weight.detach() for m in modules])))
+                self.bias.append(nn.Parameter(torch.stack([m.bias.detach() for m in modules])))
+                self.steps.append(len(self.weight) - 1)
+            else:
+                self.steps.append(modules[0])
+
+    def forward(self, x: torch.Tensor, rows: Rows) -> torch.Tensor:
+        """(S, R, in) -> (S, R, out); in training mode each dropout draws every split's mask from its generator."""
+        for step in self.steps:
+            if isinstance(step, int):
+                x = torch.baddbmm(self.bias[step].unsqueeze(1), x, self.weight[step].transpose(1, 2))
+            elif isinstance(step, nn.Dropout):
+                x = rows.dropout(x, step) if self.training and step.p > 0 else x
+            else:
+                x = step(x)
+        return x
+
+    @torch.no_grad()
+    def unstack_into(self, nets: Sequence[nn.Sequential]) -> None:
+        """Copy split s's weights into ``nets[s]`` (the separate nets they were stacked from)."""
+        for s, net in enumerate(nets):
+            linears = [m for m in net if isinstance(m, nn.Linear)]
+            for layer, weight, bias in zip(linears, self.weight, self.bias):
+                layer.weight.copy_(weight[s])
+                layer.bias.copy_(bias[s])
+
+
+class StackedNets(nn.Module):
+    """The S splits' nets of one architecture (``DMLPNets``, ``DAENets``): each child ``nn.Sequential`` stacked as
+    a :class:`StackedMLP` of the same name (``nets.force_encoder(x, rows)``)."""
+
+    def __init__(self, nets: Sequence[nn.Module]) -> None:
+        super().__init__()
+        for name, _ in nets[0].named_children():
+            self.add_module(name, StackedMLP([getattr(net, name) for net in nets]))
+
+    def unstack_into(self, nets: Sequence[nn.Module]) -> None:
+        for name, child in self.named_children():
+            child.unstack_into([getattr(net, name) for net in nets])
+
+
+@dataclass(frozen=True)
+class SplitBatch:
+    """The S splits' training pairs, padded to R rows with zeros: ``x_f`` float32 (S, R, F), ``x_p`` (S, R, P),
+    ``t_p`` the codec's targets (S, R, ...) (a binary model's word indices: 0 on padding), and their ``rows``."""
+
+    x_f: torch.Tensor
+    x_p: torch.Tensor
+    t_p: torch.Tensor
+    rows: Rows
+
+
+def split_mse(output: torch.Tensor, target: torch.Tensor, rows: Rows) -> torch.Tensor:
+    """(S,): ``F.mse_loss`` of each split's own rows of ``output`` and ``target`` (S, R, d)."""
+    return rows.sum((output - target).square()) / (rows.n * output.shape[2])
+
+
+def pad(tensors: Sequence[torch.Tensor], size: int, device: str) -> torch.Tensor:
+    """(S, size, ...) on ``device``: ``tensors[s]`` (n_s, ...) in the first n_s rows of s, zeros after."""
+    out = torch.zeros((len(tensors), size, *tensors[0].shape[1:]), dtype=tensors[0].dtype, device=device)
+    for s, t in enumerate(tensors):
+        out[s, : len(t)] = t.to(device)
+    return out
+
+
+def can_fit_together(model: Any) -> bool:
+    """Whether ``model`` (a translator or its class) takes part in :func:`fit_together` (a neural one)."""
+    return callable(getattr(model, "split_losses", None))
+
+
+def check_together(models: Sequence[Any]) -> None:
+    """``models`` must be one architecture with one params section, seeds aside, and phrase vectors of one shape."""
+    first = models[0]
+    if not can_fit_together(first):
+        raise ValueError(f"batched: {first.name} ({type(first).__name__}) trains no torch nets")
+    same = lambda m: {k: v for k, v in m.params.items() if k != "seed"}  # noqa: E731
+    for model in models[1:]:
+        if type(model) is not type(first) or same(model) != same(first) or model.codec.dim != first.codec.dim:
+            raise ValueError(f"batched: {model.name} differs from {first.name} in more than its seed; only the "
+                             "splits of one model train together")
+
+
+def fit_together(models: Sequence[Any], pairs: Sequence[tuple[np.ndarray, Sequence[Phrase]]], *,
+                 progress: bool = False, desc: str | None = None) -> list[Any]:
+    """Fit ``models[s]`` on ``pairs[s]`` (impulse, phrases) for every s, as one stacked model (module docstring) on
+    the models' ``device``. Each model ends fitted as by its own ``fit``: ``nets_`` (on the CPU), ``force_dim_``,
+    ``n_train_``, ``loss_`` (its own last loss), ``device_``. Returns the models."""
+    if len(models) != len(pairs):
+        raise ValueError(f"batched: {len(models)} models but {len(pairs)} training sets")
+    if not models:
+        return []
+    check_together(models)
+    first, p = models[0], models[0].params
+    device = training.resolve_device(p["device"])
+    encoded = [training.encode_pairs(model, *pair) for model, pair in zip(models, pairs)]
+    if len({x_f.shape[1] for x_f, _, _ in encoded}) != 1:
+        raise ValueError("batched: the splits' impulses differ in width")
+    nets, generators = [], []
+    for model, (x_f, _, _) in zip(models, encoded):
+        with training.seeded(model.params["seed"], device):
+            nets.append(model._nets(x_f.shape[1]))  # the separate fit's init, on the CPU
+            generators.append(training.draw_generator(device))
+    stacked = StackedNets(nets).to(device)
+    rows = Rows.of([len(x_f) for x_f, _, _ in encoded], generators, device=device)
+    batch = SplitBatch(*(pad([e[i] for e in encoded], rows.size, device) for i in range(3)), rows=rows)
+    last: list[torch.Tensor] = []
+
+    def epoch_loss() -> torch.Tensor:
+        losses = first.split_losses(stacked, batch)  # (S,)
+        last[:] = [losses]
+        return losses.sum()
+
+    training.fit_full_batch(stacked, epoch_loss, epochs=p["epochs"], lr=p["lr"], precision=p["precision"],
+                            progress=progress, desc=desc or f"{first.name} x{len(models)}")
+    stacked.unstack_into(nets)
+    for model, net, (x_f, _, _), loss in zip(models, nets, encoded, last[0].detach().cpu().tolist()):
+        model.nets_, model.force_dim_, model.n_train_, model.loss_ = net.eval(), x_f.shape[1], len(x_f), loss
+        model.device_ = device
+    return list(models)
