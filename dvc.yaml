@@ -132,6 +132,7 @@ stages:
       - train.precision
       - train.random_draws
       - train.device
+      - train.batched
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
@@ -164,6 +165,7 @@ stages:
       - train.precision
       - train.random_draws
       - train.device
+      - train.batched
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true

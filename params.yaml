@@ -112,6 +112,9 @@ train:
   device: auto                   # auto: cuda where torch sees a CUDA device, else cpu | cpu | cuda (fails without one).
                                  # Nets start from the CPU's init on every device; on cuda noise and dropout come from
                                  # the GPU's generator (other draws than the CPU's), and auto precision means bf16 there
+  batched: auto                  # evaluation stages: fit a model's missing splits together as one stacked model, each
+                                 # split as its own fit would end (same init and draws; float rounding apart) | auto: on
+                                 # for cuda, off for cpu (no faster per split on a CPU) | true | false (README: Performance)
 
 # ---- experiments (SPEC §7) ----
 eval:

@@ -33,6 +33,11 @@ therefore only reads checked checkpoints.
 
 Results never depend on the number of workers: every split runs with the same torch thread count
 (``train.threads``) and its own seed.
+
+With the batched path on (``train.batched``, :func:`batched_fits`: by default on a CUDA device), the stage fits a
+neural model's missing splits together in its own process as one stacked model (``forcelang.models.batched``: each
+split ends as its own fit would, to float rounding), then scores and checkpoints each split as a worker does
+(:func:`fit_and_score_together`); the key holds the resolved ``train.device`` and ``train.batched``.
 """
 
 from __future__ import annotations
@@ -55,8 +60,9 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, metrics
-from forcelang.models import declared, make_model, spec, train_settings
-from forcelang.models.training import resolve_device, resolve_precision, set_threads
+from forcelang.models import architecture, batched, declared, make_model, spec, train_settings
+from forcelang.models.base import Translator
+from forcelang.models.training import resolve_batched, resolve_device, resolve_precision, set_threads
 from forcelang.phrases import BinaryVector, PhraseTable
 from forcelang.progress import bar
 
@@ -105,7 +111,7 @@ def split_key(
     binary: Mapping[str, Any] | None = None, code: str | None = None,
 ) -> str:
     """Hash of everything a split's result depends on: rows, the model's declaration and params section, the binary
-    vector, threads/precision/draws/device, input contents and the package source (``code``, default
+    vector, threads/precision/draws/device/batching, input contents and the package source (``code``, default
     :func:`code_hash`)."""
     declared, train = spec(params, model), params["train"]
     payload = {
@@ -113,9 +119,18 @@ def split_key(
         "architecture": declared.architecture, "encoding": declared.encoding, "params": dict(params[model]),
         "threads": train["threads"], "precision": resolve_precision(train["precision"], train["device"]),
         "random_draws": train["random_draws"], "device": resolve_device(train["device"]),
+        "batched": batched_fits(params, model),
         "inputs": dict(sorted(hashes.items())), "seed": seed, "code": code if code is not None else code_hash(),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def batched_fits(params: Mapping[str, Any], model: str) -> bool:
+    """Whether an evaluation stage fits ``model``'s splits together: ``train.batched`` on the resolved
+    ``train.device``, for a model that trains torch nets (``batched.can_fit_together``)."""
+    train = params["train"]
+    return (resolve_batched(train["batched"], resolve_device(train["device"]))
+            and batched.can_fit_together(architecture(spec(params, model).architecture)))
 
 
 def checkpoint_stem(name: str) -> str:
@@ -148,6 +163,7 @@ def _load_data(inputs: Inputs, _hashes: tuple) -> dict[str, Any]:
         "position": pd.Index(index["row"].to_numpy()),
         "words": metrics.WordTable.from_npz(inputs.words),
         "phrase_table": PhraseTable.from_npz(inputs.phrase_table) if inputs.phrase_table is not None else None,
+        "phrases": list(zip(index["modifier"].astype(str), index["direction"].astype(str))),
     }
 
 
@@ -158,20 +174,54 @@ def _positions(data: dict[str, Any], rows: Sequence[int], name: str) -> np.ndarr
     return pos
 
 
+def _task_data(task: Mapping[str, Any]) -> dict[str, Any]:
+    return _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
+
+
+def task_model(task: Mapping[str, Any]) -> Translator:
+    """The unfitted model of a task's split: its seed, its phrase vectors."""
+    data = _task_data(task)
+    vectors = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else data["phrase_table"]
+    return make_model(task["params"], task["model"], phrase_vectors=vectors, seed=task["seed"])
+
+
+def training_pairs(task: Mapping[str, Any]) -> tuple[np.ndarray, list[tuple[str, str]]]:
+    """The impulses and phrases of a task's train rows."""
+    data, split = _task_data(task), task["split"]
+    train = _positions(data, split["train"], split["name"])
+    return data["impulse"][train], [data["phrases"][i] for i in train]
+
+
 def fit_and_score(task: Mapping[str, Any]) -> dict[str, Any]:
     """Train on one split's train rows, score its test rows, write its checkpoint; runs inside a worker."""
     set_threads(int(task["params"]["train"]["threads"]))
-    data = _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
-    split = task["split"]
+    _task_data(task)  # read before the clock starts
+    start = time.perf_counter()
+    model = task_model(task)
+    model.fit(*training_pairs(task))
+    return score_split(task, model, fit_seconds=time.perf_counter() - start)
+
+
+def fit_and_score_together(tasks: Sequence[Mapping[str, Any]], *, desc: str, progress: bool) -> list[dict[str, Any]]:
+    """The batched path (:func:`batched_fits`): fit the splits of ``tasks`` (one setting and model) together in this
+    process as one stacked model (``forcelang.models.batched``; a GPU is not shared across worker processes), then
+    score and checkpoint each split as :func:`fit_and_score` does. Each json's ``fit_seconds`` is the batched fit's
+    time divided by the number of splits."""
+    set_threads(int(tasks[0]["params"]["train"]["threads"]))
+    _task_data(tasks[0])
+    start = time.perf_counter()
+    models = [task_model(task) for task in tasks]
+    batched.fit_together(models, [training_pairs(task) for task in tasks], progress=progress, desc=desc)
+    seconds = (time.perf_counter() - start) / len(tasks)
+    return [score_split(task, model, fit_seconds=seconds) for task, model in zip(tasks, models)]
+
+
+def score_split(task: Mapping[str, Any], model: Translator, *, fit_seconds: float) -> dict[str, Any]:
+    """Score a task's fitted model on its split's test rows and write the split's checkpoint (npz, then json)."""
+    data, split = _task_data(task), task["split"]
     train = _positions(data, split["train"], split["name"])
     test = _positions(data, split["test"], split["name"])
-    index = data["index"]
-    phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
-    start = time.perf_counter()
-    vectors = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else data["phrase_table"]
-    model = make_model(task["params"], task["model"], phrase_vectors=vectors, seed=task["seed"])
-    model.fit(data["impulse"][train], [phrases[i] for i in train])
-    fit_seconds = time.perf_counter() - start
+    index, phrases = data["index"], data["phrases"]
     true_phrases = [phrases[i] for i in test]
     scale = index["scale"].to_numpy(dtype=np.float64)[test][:, None]
     pred_impulse = np.asarray(model.phrase_to_force(true_phrases), dtype=np.float64) * scale
@@ -383,8 +433,11 @@ def evaluate_setting(
             stale.unlink()
     if protocol is not None:
         protocol.done += len(summary.reused)
-    _run_tasks(tasks, workers=workers, threads=threads, desc=f"{setting}/{model}", progress=progress,
-               protocol=protocol)
+    if tasks and batched_fits(params, model):
+        fit_and_score_together(tasks, desc=f"{setting}/{model} x{len(tasks)}", progress=progress)
+    else:
+        _run_tasks(tasks, workers=workers, threads=threads, desc=f"{setting}/{model}", progress=progress,
+                   protocol=protocol)
     summary.split_means = write_outputs(setting, model, splits=splits, index_path=inputs.index, out_dir=out)
     return summary
 

@@ -15,6 +15,7 @@ import pytest
 from conftest import repo_params
 from forcelang import io, metrics, vocab
 from forcelang.evaluate import Inputs, ProtocolProgress, code_hash, evaluate_setting, split_key, split_seed
+from forcelang.models import batched
 from forcelang.phrases import PhraseTable, metric_words
 from forcelang.splits import make_splits
 
@@ -220,3 +221,64 @@ def test_protocol_progress_counts_every_stages_splits_and_estimates_the_rest(dat
     # missing: DMLP_B in_distribution 2 x 15 s, DMLP_B ood_direction 3 x 15 s, SVM_KNN ood_direction 2 x 1 s
     assert protocol.other_seconds == pytest.approx(2 * 15 + 3 * 15 + 2 * 1)
     assert protocol.postfix(1, 3, 2.0, 1) == f"protocol 4/14 splits, ~{(77 + 6) / 60:.0f} min left"
+
+
+def test_the_batched_path_writes_the_metrics_of_separate_fits(data, tmp_path, monkeypatch):
+    """train.batched: true on the CPU fits a model's splits together (here of different training sizes, one held-out
+    direction each) in the stage's process; the outputs match separate fits to float rounding, the checkpoints are
+    those fit_and_score writes, and a rerun reuses them."""
+    inputs, index = data
+    splits = make_splits(index, "ood_direction", seed=0, options={"words": "all"})
+    assert len(splits) == 3 and len({len(s["train"]) for s in splits}) > 1  # 26 or 27 rows
+    together_calls, fit_together = [], batched.fit_together
+
+    def spy(models, pairs, **kwargs):
+        together_calls.append(len(models))
+        return fit_together(models, pairs, **kwargs)
+
+    monkeypatch.setattr(batched, "fit_together", spy)
+    for model in ("DMLP_B", "DAE_S"):
+        runs = {}
+        for on in (False, True):
+            params = tiny_params()
+            params[model]["epochs"] = 6
+            params["train"]["batched"] = on
+            out = tmp_path / f"{model}-{on}"
+            runs[on] = evaluate_setting("ood_direction", model, splits=splits, params=params, inputs=inputs,
+                                        out_dir=out, workers=1, progress=False)
+            assert runs[on].fitted == [s["name"] for s in splits] and runs[on].device == "cpu"
+        separate, together = (tmp_path / f"{model}-{on}" for on in (False, True))
+        pd.testing.assert_frame_equal(runs[True].split_means, runs[False].split_means, check_exact=False, atol=1e-5)
+        np.testing.assert_allclose(io.load_npz(together / "predictions.npz")["impulse"],
+                                   io.load_npz(separate / "predictions.npz")["impulse"], rtol=0, atol=1e-5)
+        assert sorted(p.name for p in (together / "checkpoints").iterdir()) == sorted(
+            p.name for p in (separate / "checkpoints").iterdir())
+        meta = io.read_json(together / "checkpoints" / f"{splits[0]['name']}.json")
+        assert meta["device"] == "cpu" and meta["n_train"] == len(splits[0]["train"]) and meta["fit_seconds"] > 0
+        again = evaluate_setting("ood_direction", model, splits=splits, params=params, inputs=inputs,
+                                 out_dir=together, workers=1, progress=False)
+        assert again.fitted == [] and len(again.reused) == 3
+    assert together_calls == [3, 3]  # one batched fit of the 3 splits per model, none with batched: false
+
+
+def test_batched_and_device_are_in_the_checkpoint_key(monkeypatch):
+    def key(params, model="DMLP_B"):
+        return split_key(split={"train": [0, 1], "test": [2]}, model=model, params=params, hashes={}, seed=0, code="c")
+
+    on = tiny_params()
+    on["train"]["batched"] = True
+    cpu = key(PARAMS)
+    assert key(on) != cpu
+    assert key(on, "SVM_KNN") == key(PARAMS, "SVM_KNN")  # SVM_KNN is never batched
+    monkeypatch.setattr("torch.cuda.is_available", lambda: True)  # train.device: auto now resolves to cuda
+    assert key(PARAMS) != cpu
+
+
+def test_device_cuda_without_a_gpu_fails_before_any_fit(data, tmp_path, monkeypatch):
+    inputs, index = data
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)
+    params = tiny_params()
+    params["train"]["device"] = "cuda"
+    with pytest.raises(ValueError, match="train.device: cuda, but torch .* sees no CUDA device"):
+        run(inputs, index, tmp_path / "cuda", model="DMLP_B", params=params)
+    assert not list((tmp_path / "cuda" / "checkpoints").glob("*.json"))
