@@ -10,7 +10,7 @@ the CPU) and predicts, saves and loads exactly like a model fitted alone.
 How it reproduces the separate fit of each split:
 
 - init: split s's nets are built by ``model._nets`` under ``seeded(seed_s)``, as in its separate fit, then stacked:
-  the s-th ``nn.Linear`` weights of the S nets become one weight (S, out, in) and bias (S, out), run by ``baddbmm``.
+  the k-th ``nn.Linear`` of the S nets becomes one weight (S, in, out) and bias (S, out), run by ``baddbmm``.
 - random draws: right after split s's init, the generator's state is taken into a generator of split s's own
   (:func:`~forcelang.models.training.draw_generator`, on the training device). Each of split s's draws (the input
   noise, then every dropout mask in forward order, each epoch) comes from it, by the same call on the same shape as
@@ -31,6 +31,7 @@ they launch S small kernels per draw, which a GPU absorbs.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -65,20 +66,27 @@ class Rows:
         """R, the padded row count."""
         return self.mask.shape[1]
 
+    @functools.cached_property
+    def padded(self) -> bool:
+        """Whether any split has fewer than R rows."""
+        return min(self.counts) < self.size
+
     def sum(self, values: torch.Tensor) -> torch.Tensor:
         """(S,): each split's sum of ``values`` (S, R, ...) over its own rows (padding rows weigh 0)."""
-        mask = self.mask.reshape(*self.mask.shape, *[1] * (values.dim() - 2))
-        return (values * mask).flatten(1).sum(1)
+        if self.padded:
+            values = values * self.mask.reshape(*self.mask.shape, *[1] * (values.dim() - 2))
+        return values.flatten(1).sum(1)
 
     # ---- the draws, each split's from its generator, by the calls of training.py on the split's own rows
     def noise(self, x: torch.Tensor, level: float, random_draws: str) -> torch.Tensor:
         """``training.multiplicative_noise`` of every split's rows of ``x`` (S, R, F)."""
         if level <= 0:
             return x
-        factor = torch.zeros_like(x)
+        factor = torch.empty_like(x)
         for s, (count, generator) in enumerate(zip(self.counts, self.generators)):
-            factor[s, :count] = training.noise_factor((count, *x.shape[2:]), level, random_draws, dtype=x.dtype,
-                                                      device=x.device, generator=generator)
+            training.noise_factor((count, *x.shape[2:]), level, random_draws, dtype=x.dtype, device=x.device,
+                                  generator=generator, out=factor[s, :count])
+            factor[s, count:] = 0.0
         return x * factor
 
     def dropout(self, x: torch.Tensor, module: nn.Dropout) -> torch.Tensor:
@@ -91,9 +99,10 @@ class Rows:
                 lanes = training.lanes16((count, *x.shape[2:]), device=x.device, generator=generator)
                 keep[s, :count] = lanes >= training.lane_threshold(p)
             return x * keep * (1.0 / (1.0 - p))
-        noise = torch.zeros_like(x)  # nn.Dropout on the CPU: x * empty_like(x).bernoulli_(1 - p).div_(1 - p)
+        noise = torch.empty_like(x)  # nn.Dropout on the CPU: x * empty_like(x).bernoulli_(1 - p).div_(1 - p)
         for s, (count, generator) in enumerate(zip(self.counts, self.generators)):
             noise[s, :count].bernoulli_(1.0 - p, generator=generator)
+            noise[s, count:] = 0.0
         return x * noise.div_(1.0 - p)
 
     # ---- the DAE decoders' stacked batch
@@ -104,23 +113,42 @@ class Rows:
     def stack(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
         """(S, 2R, d): split s's rows of ``first`` then its rows of ``second`` (both (S, R, d)), then padding: the
         separate fit's ``torch.cat([first, second])`` in each split's first 2 n_s rows."""
-        size = self.size
-        i = torch.arange(2 * size, device=self.mask.device)
-        n = self.n.long()[:, None]
-        index = torch.where(i < n, i, torch.where(i < 2 * n, size + i - n, 0))  # padding rows copy row 0
-        return torch.take_along_dim(torch.cat([first, second], 1), index[..., None], dim=1)
+        both = torch.cat([first, second], 1)  # (S, 2R, d): split s's second rows start at R
+        if not self.padded:
+            return both
+        return both.flatten(0, 1).index_select(0, self._stacked_rows).view(both.shape)
 
     def unstack(self, both: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The inverse of :meth:`stack` on an output (S, 2R, d): its rows from ``first`` and from ``second``, each
         (S, R, d) with split s's in its first n_s rows (the separate fit's ``split(n)``)."""
         size = self.size
-        index = (self.n.long()[:, None] + torch.arange(size, device=self.mask.device)).clamp(max=2 * size - 1)
-        return both[:, :size], torch.take_along_dim(both, index[..., None], dim=1)
+        if not self.padded:
+            return both.split(size, dim=1)  # backward: one cat, as the separate fit's split(n)
+        second = both.flatten(0, 1).index_select(0, self._second_rows)
+        return both[:, :size], second.view(len(self.counts), size, *both.shape[2:])
+
+    @functools.cached_property
+    def _stacked_rows(self) -> torch.Tensor:
+        """(S * 2R,) int64: the row of ``cat([first, second], 1).flatten(0, 1)`` behind each row of :meth:`stack`
+        (split s: its n_s first rows, its n_s second rows from R on, then its row 0 as padding)."""
+        size, device = self.size, self.mask.device
+        i, n = torch.arange(2 * size, device=device), self.n.long()[:, None]
+        within = torch.where(i < n, i, torch.where(i < 2 * n, size + i - n, 0))
+        return (within + 2 * size * torch.arange(len(self.counts), device=device)[:, None]).reshape(-1)
+
+    @functools.cached_property
+    def _second_rows(self) -> torch.Tensor:
+        """(S * R,) int64: the rows of a :meth:`stack`-ed output (flattened) that came from ``second``, per split
+        from its row n_s on (clamped into the split's 2R rows for its padding)."""
+        size, device = self.size, self.mask.device
+        within = (self.n.long()[:, None] + torch.arange(size, device=device)).clamp(max=2 * size - 1)
+        return (within + 2 * size * torch.arange(len(self.counts), device=device)[:, None]).reshape(-1)
 
 
 class StackedMLP(nn.Module):
     """S nets of one :func:`~forcelang.models.training.mlp` structure as one module: each ``nn.Linear`` becomes a
-    weight (S, out, in) and a bias (S, out), split s's at index s; activations and dropout act on (S, R, d)."""
+    weight (S, in, out) (split s's ``weight.T`` at index s: ``baddbmm`` then writes its gradient in the weight's
+    own layout, no transposed copy) and a bias (S, out); activations and dropout act on (S, R, d)."""
 
     def __init__(self, nets: Sequence[nn.Sequential]) -> None:
         super().__init__()
@@ -131,7 +159,7 @@ class StackedMLP(nn.Module):
         self.steps: list[int | nn.Module] = []  # an index into weight/bias, or the activation / dropout module
         for modules in zip(*nets):
             if isinstance(modules[0], nn.Linear):
-                self.weight.append(nn.Parameter(torch.stack([m.weight.detach() for m in modules])))
+                self.weight.append(nn.Parameter(torch.stack([m.weight.detach().t() for m in modules])))
                 self.bias.append(nn.Parameter(torch.stack([m.bias.detach() for m in modules])))
                 self.steps.append(len(self.weight) - 1)
             else:
@@ -141,7 +169,7 @@ class StackedMLP(nn.Module):
         """(S, R, in) -> (S, R, out); in training mode each dropout draws every split's mask from its generator."""
         for step in self.steps:
             if isinstance(step, int):
-                x = torch.baddbmm(self.bias[step].unsqueeze(1), x, self.weight[step].transpose(1, 2))
+                x = torch.baddbmm(self.bias[step].unsqueeze(1), x, self.weight[step])
             elif isinstance(step, nn.Dropout):
                 x = rows.dropout(x, step) if self.training and step.p > 0 else x
             else:
@@ -154,7 +182,7 @@ class StackedMLP(nn.Module):
         for s, net in enumerate(nets):
             linears = [m for m in net if isinstance(m, nn.Linear)]
             for layer, weight, bias in zip(linears, self.weight, self.bias):
-                layer.weight.copy_(weight[s])
+                layer.weight.copy_(weight[s].t())
                 layer.bias.copy_(bias[s])
 
 

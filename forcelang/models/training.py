@@ -116,13 +116,16 @@ def multiplicative_noise(x: torch.Tensor, level: float, random_draws: str = "tor
 
 
 def noise_factor(shape: torch.Size | tuple[int, ...], level: float, random_draws: str, *, dtype: torch.dtype,
-                 device: torch.device | str, generator: torch.Generator | None = None) -> torch.Tensor:
+                 device: torch.device | str, generator: torch.Generator | None = None,
+                 out: torch.Tensor | None = None) -> torch.Tensor:
     """The factors :func:`multiplicative_noise` multiplies by (``level > 0``), drawn from ``generator`` (default:
-    the device's default generator)."""
+    the device's default generator); into ``out`` (of ``shape``, contiguous) where given."""
     if random_draws == "lanes16":
         lanes = lanes16(shape, device=device, generator=generator)
-        return lanes.to(dtype).add_(0.5).mul_(level / 32768.0).add_(1.0)
-    return torch.empty(shape, dtype=dtype, device=device).uniform_(1.0 - level, 1.0 + level, generator=generator)
+        factor = lanes.to(dtype).add_(0.5).mul_(level / 32768.0).add_(1.0)
+        return factor if out is None else out.copy_(factor)
+    out = torch.empty(shape, dtype=dtype, device=device) if out is None else out
+    return out.uniform_(1.0 - level, 1.0 + level, generator=generator)
 
 
 @contextlib.contextmanager

@@ -67,14 +67,22 @@ def outputs(model, impulse, phrases) -> dict[str, np.ndarray]:
     return {"phrase_to_force": model.phrase_to_force(phrases), **raw}
 
 
-def separate_and_together(name: str, params: dict, study) -> tuple[list, list]:
+def separate_and_together(name: str, params: dict, study, rows=ROWS) -> tuple[list, list]:
     impulse, phrases = study
     vectors = vectors_for(name, phrases)
-    pairs = [(impulse[a:b], phrases[a:b]) for a, b in ROWS]
+    pairs = [(impulse[a:b], phrases[a:b]) for a, b in rows]
     seeds = [11, 12, 13]
     separate = [make_model(params, name, phrase_vectors=vectors, seed=s).fit(*pair) for s, pair in zip(seeds, pairs)]
     together = fit_together([make_model(params, name, phrase_vectors=vectors, seed=s) for s in seeds], pairs)
     return separate, together
+
+
+def assert_same_fits(separate: list, together: list, study) -> None:
+    impulse, phrases = study
+    for alone, batched in zip(separate, together):
+        want, got = outputs(alone, impulse, phrases), outputs(batched, impulse, phrases)
+        for key in want:
+            np.testing.assert_allclose(got[key], want[key], rtol=0, atol=ATOL, err_msg=f"{alone.name} {key}")
 
 
 @pytest.mark.parametrize("random_draws", ["torch", "lanes16"])
@@ -118,21 +126,23 @@ def test_the_stacked_decoder_batch_is_each_splits_cat_of_its_rows() -> None:
     assert torch.equal(a[0, :2], first[0, :2]) and torch.equal(b[0, :2], second[0, :2])
     assert torch.equal(a[1], first[1]) and torch.equal(b[1], second[1])
     assert rows.doubled().counts == (4, 6) and rows.doubled().size == 6
+    full = Rows.of([3, 3], [torch.Generator()] * 2, device="cpu")  # no padding: a plain cat and split
+    assert not full.padded and rows.padded
+    assert torch.equal(full.stack(first, second), torch.cat([first, second], 1))
+    assert all(torch.equal(a, b) for a, b in zip(full.unstack(full.stack(first, second)), (first, second)))
 
 
 @pytest.mark.parametrize("random_draws", ["torch", "lanes16"])
 @pytest.mark.parametrize("name", NEURAL)
 def test_a_batched_fit_reproduces_the_separate_fit_of_each_split(name: str, random_draws: str, study) -> None:
     separate, together = separate_and_together(name, small_params(random_draws), study)
-    impulse, phrases = study
+    assert_same_fits(separate, together, study)
     for alone, batched in zip(separate, together):
-        want, got = outputs(alone, impulse, phrases), outputs(batched, impulse, phrases)
-        for key in want:
-            np.testing.assert_allclose(got[key], want[key], rtol=0, atol=ATOL, err_msg=f"{name} {key}")
         assert batched.loss_ == pytest.approx(alone.loss_, rel=1e-5)
         assert (batched.n_train_, batched.force_dim_, batched.device_) == (alone.n_train_, alone.force_dim_, "cpu")
         assert not batched.nets_.training
     # the splits did learn different things (their own rows and seeds)
+    phrases = study[1]
     assert not np.allclose(together[0].phrase_to_force(phrases), together[1].phrase_to_force(phrases))
 
 
@@ -143,11 +153,13 @@ def test_a_batched_fit_reproduces_the_separate_fit_of_each_split(name: str, rand
 ])
 def test_the_other_loss_forms_are_reproduced_too(name: str, overrides: dict, study) -> None:
     separate, together = separate_and_together(name, small_params(**overrides), study)
-    impulse, phrases = study
-    for alone, batched in zip(separate, together):
-        want, got = outputs(alone, impulse, phrases), outputs(batched, impulse, phrases)
-        for key in want:
-            np.testing.assert_allclose(got[key], want[key], rtol=0, atol=ATOL, err_msg=f"{name} {key}")
+    assert_same_fits(separate, together, study)
+
+
+@pytest.mark.parametrize("name", ["DMLP_B", "DAE_S"])
+def test_splits_of_one_size_are_reproduced_without_padding(name: str, study) -> None:
+    separate, together = separate_and_together(name, small_params(), study, rows=[(0, 36), (36, 72), (72, 108)])
+    assert_same_fits(separate, together, study)
 
 
 @pytest.mark.parametrize("name", ["DMLP_S", "DAE_B"])
