@@ -4,13 +4,14 @@ stacked model, each split ending as its own separate fit (:func:`~forcelang.mode
 Where it sits: an evaluation stage with the batched path on (``forcelang.evaluate``) builds one model per missing
 split (their seeds differ) and calls :func:`fit_together`; a model class takes part by having a method
 ``split_losses(nets, batch)`` (``dmlp.py``, ``dae.py``) that returns its separate fit's loss for every split, shape
-(S,), each over that split's own rows. Afterwards each model holds its own nets (the stacked weights unstacked, on
-the CPU) and predicts, saves and loads exactly like a model fitted alone.
+(S,), each over that split's own rows. Afterwards each model holds its own nets (on the CPU) and predicts, saves
+and loads exactly like a model fitted alone.
 
 How it reproduces the separate fit of each split:
 
-- init: split s's nets are built by ``model._nets`` under ``seeded(seed_s)``, as in its separate fit, then stacked:
-  the k-th ``nn.Linear`` of the S nets becomes one weight (S, in, out) and bias (S, out), run by ``baddbmm``.
+- init: split s's nets are built by ``model._nets`` under ``seeded(seed_s)``, as in its separate fit. They stay
+  split s's parameters (:class:`StackedNets` only runs them): each forward stacks the k-th ``nn.Linear`` of the S
+  nets into a weight (S, out, in) and a bias (S, out) and runs them by ``baddbmm`` on (S, R, in) batches.
 - random draws: right after split s's init, the generator's state is taken into a generator of split s's own
   (:func:`~forcelang.models.training.draw_generator`, on the training device). Each of split s's draws (the input
   noise, then every dropout mask in forward order, each epoch) comes from it, by the same call on the same shape as
@@ -19,14 +20,16 @@ How it reproduces the separate fit of each split:
   are its first n_s (:class:`Rows`). Every loss term sums over the split's own rows and divides by its own count
   (:meth:`Rows.sum`), so padding changes nothing. The DAE decoders' stacked batch ``[z_f; z_p]`` is packed per split
   as its 2 n_s rows, then padding (:meth:`Rows.stack`), as the separate fit stacks it.
-- optimiser: the objective is the sum of the S losses, so split s's weights get the gradient of split s's loss only.
-  Adam is element-wise and every split shares lr, betas, eps and one step per epoch, so one fused Adam over the
-  stacked tensors keeps each split's own moments: the update of S separate Adams.
+- optimiser: the objective is the sum of the S losses, so split s's weights get the gradient of split s's loss
+  only; one fused Adam steps every split's own parameter tensors, with the lr, betas, eps and step count of the
+  separate fit: each split's own moments and the update of its own Adam.
 
-What differs is the order of the arithmetic (batched matmuls, padded reductions): predictions agree to float
-rounding (the tests: within 1e-5 after a short fit), not bit for bit, so ``train.batched`` is a result param, as
-``train.threads`` is. The per-split loops over the draws keep each split's calls as its separate fit makes them;
-they launch S small kernels per draw, which a GPU absorbs.
+On the CPU, in fp32, splits of one size (the in-distribution setting) train bit for bit as their separate fits: the
+CPU's ``bmm`` is a loop of ``mm`` calls, and :func:`linear` and :func:`products` make the calls, and the bias
+sums, that the separate fit's ``nn.Linear`` and similarity matrices make, forward and backward. Splits of different sizes, bf16 and a GPU's batched kernels sum in another order:
+float rounding, which Adam (dividing each gradient by its own size) grows over the epochs, so ``train.batched``
+is a result param, as ``train.threads`` is. The per-split loops over the draws keep each split's calls as its
+separate fit makes them; they launch S small kernels per draw, which a GPU absorbs.
 """
 
 from __future__ import annotations
@@ -146,58 +149,41 @@ class Rows:
 
 
 class StackedMLP(nn.Module):
-    """S nets of one :func:`~forcelang.models.training.mlp` structure as one module: each ``nn.Linear`` becomes a
-    weight (S, in, out) (split s's ``weight.T`` at index s: ``baddbmm`` then writes its gradient in the weight's
-    own layout, no transposed copy) and a bias (S, out); activations and dropout act on (S, R, d)."""
+    """S nets of one :func:`~forcelang.models.training.mlp` structure run as one on (S, R, d) batches. The
+    parameters stay the S nets' own (so each has its own Adam state, updated as in its separate fit, and the
+    trained nets are the splits' models); every forward stacks each layer's S weights (S, out, in) and biases
+    (S, out) and runs them by :func:`linear`."""
 
     def __init__(self, nets: Sequence[nn.Sequential]) -> None:
         super().__init__()
         shapes = {tuple((type(m), getattr(m, "weight", torch.empty(0)).shape) for m in net) for net in nets}
         if len(shapes) != 1:
             raise ValueError("batched: the nets of the splits differ in structure (one model's params, seeds aside)")
-        self.weight, self.bias = nn.ParameterList(), nn.ParameterList()
-        self.steps: list[int | nn.Module] = []  # an index into weight/bias, or the activation / dropout module
-        for modules in zip(*nets):
-            if isinstance(modules[0], nn.Linear):
-                self.weight.append(nn.Parameter(torch.stack([m.weight.detach().t() for m in modules])))
-                self.bias.append(nn.Parameter(torch.stack([m.bias.detach() for m in modules])))
-                self.steps.append(len(self.weight) - 1)
-            else:
-                self.steps.append(modules[0])
+        self.nets = nn.ModuleList(nets)
+        # per position: the index of a linear layer, or the activation / dropout module (the same for every split)
+        self.steps: list[int | nn.Module] = [i if isinstance(m, nn.Linear) else m for i, m in enumerate(nets[0])]
 
     def forward(self, x: torch.Tensor, rows: Rows) -> torch.Tensor:
         """(S, R, in) -> (S, R, out); in training mode each dropout draws every split's mask from its generator."""
         for step in self.steps:
             if isinstance(step, int):
-                x = torch.baddbmm(self.bias[step].unsqueeze(1), x, self.weight[step])
+                weight = torch.stack([net[step].weight for net in self.nets])
+                x = linear(x, weight, torch.stack([net[step].bias for net in self.nets]))
             elif isinstance(step, nn.Dropout):
                 x = rows.dropout(x, step) if self.training and step.p > 0 else x
             else:
                 x = step(x)
         return x
 
-    @torch.no_grad()
-    def unstack_into(self, nets: Sequence[nn.Sequential]) -> None:
-        """Copy split s's weights into ``nets[s]`` (the separate nets they were stacked from)."""
-        for s, net in enumerate(nets):
-            linears = [m for m in net if isinstance(m, nn.Linear)]
-            for layer, weight, bias in zip(linears, self.weight, self.bias):
-                layer.weight.copy_(weight[s].t())
-                layer.bias.copy_(bias[s])
-
 
 class StackedNets(nn.Module):
-    """The S splits' nets of one architecture (``DMLPNets``, ``DAENets``): each child ``nn.Sequential`` stacked as
-    a :class:`StackedMLP` of the same name (``nets.force_encoder(x, rows)``)."""
+    """The S splits' nets of one architecture (``DMLPNets``, ``DAENets``) run as one: each child ``nn.Sequential``
+    as a :class:`StackedMLP` of the same name (``nets.force_encoder(x, rows)``); its parameters are the S nets'."""
 
     def __init__(self, nets: Sequence[nn.Module]) -> None:
         super().__init__()
         for name, _ in nets[0].named_children():
             self.add_module(name, StackedMLP([getattr(net, name) for net in nets]))
-
-    def unstack_into(self, nets: Sequence[nn.Module]) -> None:
-        for name, child in self.named_children():
-            child.unstack_into([getattr(net, name) for net in nets])
 
 
 @dataclass(frozen=True)
@@ -209,6 +195,58 @@ class SplitBatch:
     x_p: torch.Tensor
     t_p: torch.Tensor
     rows: Rows
+
+
+class _Products(torch.autograd.Function):
+    """``a @ b^T`` per split with ``mm``'s backward (``grad_b = grad^T @ a``, ``mm_mat2_backward`` for the
+    transposed operand), where ``bmm``'s would be ``(a^T @ grad)^T``: the same sums in another order, a rounding
+    difference that Adam, dividing each gradient by its own size, grows over the epochs."""
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(a, b)
+        return torch.bmm(a, b.transpose(1, 2))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        a, b = ctx.saved_tensors
+        return torch.bmm(grad, b), torch.bmm(grad.transpose(1, 2), a)
+
+
+class _Linear(torch.autograd.Function):
+    """``baddbmm(bias, x, weight^T)`` whose backward runs, per split, the products ``nn.Linear``'s ``addmm``
+    backward runs (``grad @ W``, ``grad^T @ x``) and sums each split's bias gradient over its own rows alone (a
+    reduction over dim 1 of (S, R, out) rounds some columns otherwise)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        x, weight = ctx.saved_tensors
+        grad_x = grad.bmm(weight) if ctx.needs_input_grad[0] else None
+        return grad_x, grad.transpose(1, 2).bmm(x), torch.stack([g.sum(0) for g in grad])
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """(S, R, out): ``x`` (S, R, in) @ ``weight`` (S, out, in)^T + ``bias`` (S, out), each split as its
+    ``nn.Linear``. On the CPU in fp32 through :class:`_Linear`, so that splits of one size get the separate fits'
+    gradients bit for bit (the CPU's ``bmm`` is a loop of ``mm``); on a GPU or under bf16 autocast plain
+    ``baddbmm``, one kernel, whose batched products round otherwise anyway."""
+    if x.device.type != "cpu" or torch.is_autocast_enabled(x.device.type):
+        return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+    return _Linear.apply(x, weight, bias)
+
+
+def products(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(S, R, R): ``a[s] @ b[s].T`` for ``a``, ``b`` (S, R, d), computed (forward and backward) as the separate
+    fit's ``a @ b.T`` is on each split (the DAE's similarity and distance matrices); under bf16 autocast plain
+    ``bmm`` (autocast casts it)."""
+    if torch.is_autocast_enabled(a.device.type):
+        return torch.bmm(a, b.transpose(1, 2))
+    return _Products.apply(a, b)
 
 
 def split_mse(output: torch.Tensor, target: torch.Tensor, rows: Rows) -> torch.Tensor:
@@ -261,7 +299,7 @@ def fit_together(models: Sequence[Any], pairs: Sequence[tuple[np.ndarray, Sequen
         with training.seeded(model.params["seed"], device):
             nets.append(model._nets(x_f.shape[1]))  # the separate fit's init, on the CPU
             generators.append(training.draw_generator(device))
-    stacked = StackedNets(nets).to(device)
+    stacked = StackedNets(nets).to(device)  # moves the splits' nets: they are what it trains
     rows = Rows.of([len(x_f) for x_f, _, _ in encoded], generators, device=device)
     batch = SplitBatch(*(pad([e[i] for e in encoded], rows.size, device) for i in range(3)), rows=rows)
     last: list[torch.Tensor] = []
@@ -273,8 +311,7 @@ def fit_together(models: Sequence[Any], pairs: Sequence[tuple[np.ndarray, Sequen
 
     training.fit_full_batch(stacked, epoch_loss, epochs=p["epochs"], lr=p["lr"], precision=p["precision"],
                             progress=progress, desc=desc or f"{first.name} x{len(models)}")
-    stacked.unstack_into(nets)
     for model, net, (x_f, _, _), loss in zip(models, nets, encoded, last[0].detach().cpu().tolist()):
-        model.nets_, model.force_dim_, model.n_train_, model.loss_ = net.eval(), x_f.shape[1], len(x_f), loss
+        model.nets_, model.force_dim_, model.n_train_, model.loss_ = net.cpu().eval(), x_f.shape[1], len(x_f), loss
         model.device_ = device
     return list(models)

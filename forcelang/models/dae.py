@@ -67,7 +67,7 @@ def split_info_nce(z_f: torch.Tensor, z_p: torch.Tensor, rows: batched.Rows, *, 
     labels = torch.where(real, torch.arange(r, device=f.device), 0).reshape(-1)
 
     def cross_entropy(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        logits = (a @ b.transpose(1, 2) / temperature).masked_fill(~real[:, None, :], float("-inf"))
+        logits = (batched.products(a, b) / temperature).masked_fill(~real[:, None, :], float("-inf"))
         return rows.sum(F.cross_entropy(logits.reshape(s * r, r), labels, reduction="none").reshape(s, r)) / rows.n
 
     return 0.5 * (cross_entropy(f, p) + cross_entropy(p, f))
@@ -94,7 +94,7 @@ def split_margin_contrastive(z_f: torch.Tensor, z_p: torch.Tensor, rows: batched
     """(S,): :func:`margin_contrastive` of each split's own rows of ``z_f``, ``z_p`` (S, R, L): the (S, R, R)
     distances count only pairs of two real rows."""
     d2 = (z_f.square().sum(2, keepdim=True) + z_p.square().sum(2)[:, None, :]
-          - 2.0 * z_f @ z_p.transpose(1, 2)).clamp(min=0.0)
+          - 2.0 * batched.products(z_f, z_p)).clamp(min=0.0)
     hinge = torch.clamp(margin - d2, min=0.0)
     pairs = rows.mask[:, :, None] * rows.mask[:, None, :]
     negative = (hinge * pairs).sum((1, 2)) - rows.sum(torch.diagonal(hinge, dim1=1, dim2=2))

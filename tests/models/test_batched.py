@@ -4,6 +4,8 @@ fitted alone. On the CPU; the device settings are in ``test_training.py``."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -12,8 +14,8 @@ from conftest import repo_params, synthetic_study
 from forcelang import vocab
 from forcelang.models import load_model, make_model, save_model
 from forcelang.models.batched import Rows, can_fit_together, fit_together
-from forcelang.models.training import BernoulliDropout, LaneDropout, draw_generator, multiplicative_noise, seeded
-from forcelang.models.training import set_threads
+from forcelang.models.training import (BernoulliDropout, LaneDropout, draw_generator, multiplicative_noise,
+                                       native_bf16, seeded, set_threads)
 from forcelang.phrases import BinaryVector, PhraseTable
 
 NEURAL = ("DMLP_B", "DMLP_S", "DAE_B", "DAE_S")
@@ -156,10 +158,31 @@ def test_the_other_loss_forms_are_reproduced_too(name: str, overrides: dict, stu
     assert_same_fits(separate, together, study)
 
 
-@pytest.mark.parametrize("name", ["DMLP_B", "DAE_S"])
-def test_splits_of_one_size_are_reproduced_without_padding(name: str, study) -> None:
+@pytest.mark.parametrize("name", NEURAL)
+def test_splits_of_one_size_train_bit_for_bit_as_separate_fits_on_the_cpu(name: str, study) -> None:
+    """No padding, fp32, the CPU (whose bmm is a loop of the separate fit's mm calls): the same bits."""
     separate, together = separate_and_together(name, small_params(), study, rows=[(0, 36), (36, 72), (72, 108)])
-    assert_same_fits(separate, together, study)
+    impulse, phrases = study
+    for alone, batched in zip(separate, together):
+        want, got = outputs(alone, impulse, phrases), outputs(batched, impulse, phrases)
+        assert all(np.array_equal(got[key], want[key]) for key in want), name
+        assert all(torch.equal(a, b) for a, b in zip(alone.nets_.parameters(), batched.nets_.parameters()))
+        assert batched.loss_ == pytest.approx(alone.loss_, rel=1e-6)  # the value's sums run in another order
+
+
+@pytest.mark.parametrize("name", ["DMLP_B", "DAE_S"])
+def test_bf16_fits_together_with_fp32_weights(name: str, study) -> None:
+    """bf16 autocast (emulated on a CPU without AMX: slow, so 3 epochs) runs the stacked nets too, with fp32
+    weights; it agrees with separate bf16 fits (on this AVX2 CPU exactly; bf16's batched kernels are not promised
+    to round as the separate ones)."""
+    params = small_params(**{f"{name}.epochs": 3})
+    params["train"]["precision"] = "bf16"
+    with pytest.warns(RuntimeWarning, match="emulated") if not native_bf16() else contextlib.nullcontext():
+        separate, together = separate_and_together(name, params, study)
+    impulse, phrases = study
+    for alone, batched in zip(separate, together):
+        assert all(p.dtype == torch.float32 for p in batched.nets_.parameters())
+        np.testing.assert_allclose(batched.phrase_to_force(phrases), alone.phrase_to_force(phrases), atol=1e-3)
 
 
 @pytest.mark.parametrize("name", ["DMLP_S", "DAE_B"])
