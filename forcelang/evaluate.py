@@ -18,8 +18,9 @@ predicted impulses back to newton-seconds with each test trial's own participant
   setting are removed.
 
 The key covers the split's rows, the model's declaration and params section, the binary vector, ``train.threads``
-/ ``train.precision``, the split seed, the content of every input file, and :func:`code_hash`: the source of the
-whole ``forcelang`` package (every ``*.py`` under it, sorted, relative path + bytes). The whole package rather than
+/ ``.precision`` / ``.random_draws`` / ``.device`` / ``.batched`` (as resolved here), the split seed, the content
+of every input file, and :func:`code_hash`: the source of the whole ``forcelang`` package (every ``*.py`` under it,
+sorted, relative path + bytes). The whole package rather than
 ``dvc.yaml``'s list of deps or the modules an evaluation imports: it is simple, cannot miss a file (a lazy import,
 a new model module, a dep missing from ``dvc.yaml``), and does what a DVC user expects — code changed, recompute.
 The cost: an edit anywhere in the package (say ``report.py``) refits every split the next time the stage runs for

@@ -25,11 +25,12 @@ How it reproduces the separate fit of each split:
   separate fit: each split's own moments and the update of its own Adam.
 
 On the CPU, in fp32, splits of one size (the in-distribution setting) train bit for bit as their separate fits: the
-CPU's ``bmm`` is a loop of ``mm`` calls, and :func:`linear` and :func:`products` make the calls, and the bias
-sums, that the separate fit's ``nn.Linear`` and similarity matrices make, forward and backward. Splits of different sizes, bf16 and a GPU's batched kernels sum in another order:
-float rounding, which Adam (dividing each gradient by its own size) grows over the epochs, so ``train.batched``
-is a result param, as ``train.threads`` is. The per-split loops over the draws keep each split's calls as its
-separate fit makes them; they launch S small kernels per draw, which a GPU absorbs.
+CPU's ``bmm`` is a loop of ``mm`` calls, and :func:`linear` and :func:`products` make the calls, and the bias sums,
+that the separate fit's ``nn.Linear`` and similarity matrices make, forward and backward. Splits of different sizes,
+bf16 and a GPU's batched kernels may sum in another order: float rounding, which Adam (dividing each gradient by its
+own size) grows over the epochs, so ``train.batched`` is a result param, as ``train.threads`` is. The per-split
+loops over the draws keep each split's calls as its separate fit makes them; they launch S small kernels per draw,
+which a GPU absorbs.
 """
 
 from __future__ import annotations
