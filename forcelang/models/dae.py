@@ -160,13 +160,14 @@ class DAE(base.Translator):
         rec_p, trans_p = rows.unstack(nets.phrase_decoder(rows.stack(z_p, z_f), both).float())
         l_rec = batched.split_mse(rec_f, x_f, rows) + self.codec.split_errors(rec_p, t_p, rows)
         l_trans = batched.split_mse(trans_f, x_f, rows) + self.codec.split_errors(trans_p, t_p, rows)
-        z_f, z_p = z_f.float(), z_p.float()
-        if p["contrastive"] == "infonce":
-            contrastive = split_info_nce(z_f, z_p, rows, temperature=p["temperature"])
-        else:
-            contrastive = split_margin_contrastive(z_f, z_p, rows, margin=p["margin"], lam=p["lambda_"],
-                                                   sign=p["margin_sign"])
+        contrastive = self._split_contrastive(z_f.float(), z_p.float(), rows)
         return p["k_r"] * l_rec + p["k_t"] * l_trans + p["k_z"] * contrastive
+
+    def _split_contrastive(self, z_f: torch.Tensor, z_p: torch.Tensor, rows: batched.Rows) -> torch.Tensor:
+        p = self.params
+        if p["contrastive"] == "infonce":
+            return split_info_nce(z_f, z_p, rows, temperature=p["temperature"])
+        return split_margin_contrastive(z_f, z_p, rows, margin=p["margin"], lam=p["lambda_"], sign=p["margin_sign"])
 
     def fit(self, impulse: np.ndarray, phrases: Sequence[Phrase], *, progress: bool = False) -> "DAE":
         return training.fit_translator(self, impulse, phrases, self.dae_loss, progress=progress)

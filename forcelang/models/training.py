@@ -37,8 +37,6 @@ PRECISION_SETTINGS = ("auto", *PRECISIONS)
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "silu": nn.SiLU}
 WEIGHTS_FILE = "weights.safetensors"
 BAR_EVERY = 16  # epochs between progress-bar updates (each reads the loss back, a sync point)
-
-
 DEVICE_SETTINGS = ("auto", "cpu", "cuda")  # train.device; auto: cuda where torch sees a CUDA device, else cpu
 
 
