@@ -132,9 +132,8 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
-      - preprocess
-      - translate
-      - embed.sbert_model
+      - train.device
+      - train.batched
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
@@ -167,9 +166,8 @@ stages:
       - train.threads
       - train.precision
       - train.random_draws
-      - preprocess
-      - translate
-      - embed.sbert_model
+      - train.device
+      - train.batched
     outs:
       - ${paths.eval}/${item.setting}/${item.model}:
           persist: true
@@ -200,6 +198,7 @@ stages:
       - preprocess
       - translate
       - embed.sbert_model
+      - train.device
     outs:
       - ${paths.models}/${item.model}
 
@@ -229,6 +228,7 @@ stages:
       - preprocess
       - translate
       - embed.sbert_model
+      - train.device
     outs:
       - ${paths.models}/${item.model}
 

@@ -20,8 +20,9 @@ and returns it all; the stage's process writes each split's checkpoint as its re
   setting are removed.
 
 The key covers the split's rows, the model's declaration and params section, the binary vector, ``train.threads``
-/ ``train.precision``, the split seed, the content of every input file, and :func:`code_hash`: the source of the
-whole ``forcelang`` package (every ``*.py`` under it, sorted, relative path + bytes). The whole package rather than
+/ ``.precision`` / ``.random_draws`` / ``.device`` / ``.batched`` (as resolved here), the split seed, the content
+of every input file, and :func:`code_hash`: the source of the whole ``forcelang`` package (every ``*.py`` under it,
+sorted, relative path + bytes). The whole package rather than
 ``dvc.yaml``'s list of deps or the modules an evaluation imports: it is simple, cannot miss a file (a lazy import,
 a new model module, a dep missing from ``dvc.yaml``), and does what a DVC user expects — code changed, recompute.
 The cost: an edit anywhere in the package (say ``report.py``) refits every split the next time the stage runs for
@@ -35,6 +36,11 @@ therefore only reads checked checkpoints.
 
 Results never depend on the number of workers: every split runs with the same torch thread count
 (``train.threads``) and its own seed.
+
+With the batched path on (``train.batched``, :func:`batched_fits`: by default on a CUDA device), the stage fits a
+neural model's missing splits together in its own process as one stacked model (``forcelang.models.batched``: each
+split ends as its own fit would, to float rounding), then scores and checkpoints each split as a worker does
+(:func:`fit_and_score_together`); the key holds the resolved ``train.device`` and ``train.batched``.
 """
 
 from __future__ import annotations
@@ -58,8 +64,9 @@ import numpy as np
 import pandas as pd
 
 from forcelang import io, metrics
-from forcelang.models import declared, make_model, spec, train_settings
-from forcelang.models.training import resolve_precision, set_threads
+from forcelang.models import architecture, batched, declared, make_model, spec, train_settings
+from forcelang.models.base import Translator
+from forcelang.models.training import resolve_batched, resolve_device, resolve_precision, set_threads
 from forcelang.phrases import BinaryVector, PhraseTable
 from forcelang.pool import Pool
 from forcelang.progress import bar
@@ -109,16 +116,26 @@ def split_key(
     binary: Mapping[str, Any] | None = None, code: str | None = None,
 ) -> str:
     """Hash of everything a split's result depends on: rows, the model's declaration and params section, the binary
-    vector, threads/precision, input contents and the package source (``code``, default :func:`code_hash`)."""
-    declared = spec(params, model)
+    vector, threads/precision/draws/device/batching, input contents and the package source (``code``, default
+    :func:`code_hash`)."""
+    declared, train = spec(params, model), params["train"]
     payload = {
         "binary": binary, "train": split["train"], "test": split["test"], "model": model,
         "architecture": declared.architecture, "encoding": declared.encoding, "params": dict(params[model]),
-        "threads": params["train"]["threads"], "precision": resolve_precision(params["train"]["precision"]),
-        "random_draws": params["train"]["random_draws"],
+        "threads": train["threads"], "precision": resolve_precision(train["precision"], train["device"]),
+        "random_draws": train["random_draws"], "device": resolve_device(train["device"]),
+        "batched": batched_fits(params, model),
         "inputs": dict(sorted(hashes.items())), "seed": seed, "code": code if code is not None else code_hash(),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def batched_fits(params: Mapping[str, Any], model: str) -> bool:
+    """Whether an evaluation stage fits ``model``'s splits together: ``train.batched`` on the resolved
+    ``train.device``, for a model that trains torch nets (``batched.can_fit_together``)."""
+    train = params["train"]
+    return (resolve_batched(train["batched"], resolve_device(train["device"]))
+            and batched.can_fit_together(architecture(spec(params, model).architecture)))
 
 
 def checkpoint_stem(name: str) -> str:
@@ -134,6 +151,7 @@ class EvalSummary:
     reused: list[str] = field(default_factory=list)
     split_means: pd.DataFrame | None = None
     precision: str = "none"  # what the fits ran in (train.precision resolved here); none: a model with no torch
+    device: str = "none"  # where they ran (train.device resolved here); none: a model with no torch
 
 
 @functools.lru_cache(maxsize=2)
@@ -150,6 +168,7 @@ def _load_data(inputs: Inputs, _hashes: tuple) -> dict[str, Any]:
         "position": pd.Index(index["row"].to_numpy()),
         "words": metrics.WordTable.from_npz(inputs.words),
         "phrase_table": PhraseTable.from_npz(inputs.phrase_table) if inputs.phrase_table is not None else None,
+        "phrases": list(zip(index["modifier"].astype(str), index["direction"].astype(str))),
     }
 
 
@@ -160,6 +179,25 @@ def _positions(data: dict[str, Any], rows: Sequence[int], name: str) -> np.ndarr
     return pos
 
 
+def _task_data(task: Mapping[str, Any], data: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``data`` when given (a Dask worker is sent the loaded inputs), else the task's inputs read once per process."""
+    return data if data is not None else _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
+
+
+def task_model(task: Mapping[str, Any], data: dict[str, Any] | None = None) -> Translator:
+    """The unfitted model of a task's split: its seed, its phrase vectors."""
+    data = _task_data(task, data)
+    vectors = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else data["phrase_table"]
+    return make_model(task["params"], task["model"], phrase_vectors=vectors, seed=task["seed"])
+
+
+def training_pairs(task: Mapping[str, Any], data: dict[str, Any] | None = None) -> tuple[np.ndarray, list[tuple[str, str]]]:
+    """The impulses and phrases of a task's train rows."""
+    data, split = _task_data(task, data), task["split"]
+    train = _positions(data, split["train"], split["name"])
+    return data["impulse"][train], [data["phrases"][i] for i in train]
+
+
 def fit_and_score(task: Mapping[str, Any], data: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train on one split's train rows and score its test rows; runs inside a worker and writes nothing. Returns the
     split's checkpoint, ``arrays`` (the npz's) and ``record`` (the json's but the npz's sha256), for the stage's
@@ -167,18 +205,34 @@ def fit_and_score(task: Mapping[str, Any], data: dict[str, Any] | None = None) -
     from ``task["inputs"]`` once per process."""
     _check_code(task["code"])
     set_threads(int(task["params"]["train"]["threads"]))
-    if data is None:
-        data = _load_data(task["inputs"], tuple(sorted(task["hashes"].items())))
-    split = task["split"]
+    data = _task_data(task, data)  # read before the clock starts
+    start = time.perf_counter()
+    model = task_model(task, data)
+    model.fit(*training_pairs(task, data))
+    return score_split(task, model, fit_seconds=time.perf_counter() - start, data=data)
+
+
+def fit_and_score_together(tasks: Sequence[Mapping[str, Any]], *, desc: str, progress: bool) -> list[dict[str, Any]]:
+    """The batched path (:func:`batched_fits`): fit the splits of ``tasks`` (one setting and model) together in this
+    process as one stacked model (``forcelang.models.batched``; a GPU is not shared across worker processes), then
+    score each split as :func:`fit_and_score` does, returning the same results. Each record's ``fit_seconds`` is the
+    batched fit's time divided by the number of splits."""
+    set_threads(int(tasks[0]["params"]["train"]["threads"]))
+    _task_data(tasks[0])
+    start = time.perf_counter()
+    models = [task_model(task) for task in tasks]
+    batched.fit_together(models, [training_pairs(task) for task in tasks], progress=progress, desc=desc)
+    seconds = (time.perf_counter() - start) / len(tasks)
+    return [score_split(task, model, fit_seconds=seconds) for task, model in zip(tasks, models)]
+
+
+def score_split(task: Mapping[str, Any], model: Translator, *, fit_seconds: float,
+                data: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Score a task's fitted model on its split's test rows: the checkpoint's ``arrays`` and ``record``."""
+    data, split = _task_data(task, data), task["split"]
     train = _positions(data, split["train"], split["name"])
     test = _positions(data, split["test"], split["name"])
-    index = data["index"]
-    phrases = list(zip(index["modifier"].astype(str), index["direction"].astype(str)))
-    start = time.perf_counter()
-    vectors = BinaryVector.from_config(task["binary"]) if task["binary"] is not None else data["phrase_table"]
-    model = make_model(task["params"], task["model"], phrase_vectors=vectors, seed=task["seed"])
-    model.fit(data["impulse"][train], [phrases[i] for i in train])
-    fit_seconds = time.perf_counter() - start
+    index, phrases = data["index"], data["phrases"]
     true_phrases = [phrases[i] for i in test]
     scale = index["scale"].to_numpy(dtype=np.float64)[test][:, None]
     pred_impulse = np.asarray(model.phrase_to_force(true_phrases), dtype=np.float64) * scale
@@ -197,6 +251,7 @@ def fit_and_score(task: Mapping[str, Any], data: dict[str, Any] | None = None) -
         "key": task["key"], "name": split["name"], "held_out": split["held_out"], "model": task["model"],
         "seed": task["seed"], "n_train": len(train), "n_test": len(test), "fit_seconds": round(fit_seconds, 3),
         "precision": model.params.get("precision") if hasattr(model, "params") else None,  # as resolved here
+        "device": getattr(model, "device_", None),  # where a neural model's fit ran
     }
     return {"arrays": arrays, "record": record}
 
@@ -374,9 +429,13 @@ def evaluate_setting(
         raise ValueError(f"splits: setting {setting!r} has duplicate split names")
 
     train = train_settings(params, model)
-    summary = EvalSummary(precision=resolve_precision(train["precision"]) if "precision" in train else "none")
-    # `auto` resolved here, as the key has it: a worker on another machine's CPU would resolve it otherwise
-    task_params = {**params, "train": {**params["train"], "precision": resolve_precision(params["train"]["precision"])}}
+    summary = EvalSummary(
+        precision=resolve_precision(train["precision"], train.get("device", "cpu")) if "precision" in train else "none",
+        device=resolve_device(train["device"]) if "device" in train else "none")
+    # `auto` resolved here, as the key has it: a worker on another machine would resolve it otherwise
+    device = resolve_device(params["train"]["device"])
+    task_params = {**params, "train": {**params["train"], "device": device,
+                                       "precision": resolve_precision(params["train"]["precision"], device)}}
     tasks = []
     for i, (split, stem) in enumerate(zip(splits, stems)):
         seed = split_seed(params[model].get("seed", 0), setting, i)  # SVM_KNN has no seed: it draws nothing
@@ -393,10 +452,14 @@ def evaluate_setting(
             stale.unlink()
     if protocol is not None:
         protocol.done += len(summary.reused)
-    # Dask workers are sent the loaded inputs (they may be on machines without the files); loky's read them.
-    data = _load_data(inputs, tuple(sorted(hashes.items()))) if tasks and pool.backend == "dask" else None
-    _run_tasks(tasks, pool=pool, data=data, folder=folder, desc=f"{setting}/{model}", progress=progress,
-               protocol=protocol)
+    if tasks and batched_fits(params, model):
+        for result in fit_and_score_together(tasks, desc=f"{setting}/{model} x{len(tasks)}", progress=progress):
+            save_checkpoint(folder, result)
+    else:
+        # Dask workers are sent the loaded inputs (they may be on machines without the files); loky's read them.
+        data = _load_data(inputs, tuple(sorted(hashes.items()))) if tasks and pool.backend == "dask" else None
+        _run_tasks(tasks, pool=pool, data=data, folder=folder, desc=f"{setting}/{model}", progress=progress,
+                   protocol=protocol)
     summary.split_means = write_outputs(setting, model, splits=splits, index_path=inputs.index, out_dir=out)
     return summary
 

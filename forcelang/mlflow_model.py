@@ -33,11 +33,13 @@ the encoder folder into the model, for a machine that has forcelang but not the 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.metadata
 import json
+import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 import mlflow.pyfunc
 import numpy as np
@@ -276,15 +278,38 @@ def _newest_version(client: Any, name: str) -> Any:
 
 def load_language(uri: str, *, tracking_uri: str | None = None) -> "ForceLanguage":
     """The :class:`ForceLanguage` of the logged or registered model ``uri`` (``models:/forcelang-DAE_S/latest``,
-    ``models:/forcelang-DAE_S@champion``, ``runs:/<run>/DAE_S``), from ``tracking_uri`` (default: MLflow's own
-    resolution, ``MLFLOW_TRACKING_URI``)."""
-    import mlflow
-
-    if tracking_uri:
-        mlflow.set_tracking_uri(tracking_uri)
-        mlflow.set_registry_uri(tracking_uri)
-    loaded = mlflow.pyfunc.load_model(uri)
+    ``models:/forcelang-DAE_S@champion``, ``runs:/<run>/DAE_S``), from the store ``tracking_uri`` (default: MLflow's
+    own resolution, ``MLFLOW_TRACKING_URI``); the process's MLflow URIs are as before afterwards."""
+    with _store(tracking_uri):
+        loaded = mlflow.pyfunc.load_model(uri)
     wrapped = loaded.unwrap_python_model()
     if not isinstance(wrapped, TranslatorModel):
         raise ValueError(f"{uri}: not a forcelang translator (its python model is {type(wrapped).__name__})")
     return wrapped.language
+
+
+@contextlib.contextmanager
+def _store(uri: str | None) -> Iterator[None]:
+    """Resolve ``models:/`` and ``runs:/`` URIs against store ``uri`` meanwhile. MLflow keeps its tracking and
+    registry URIs in module globals and environment variables, so both are put back afterwards (a library call must
+    not point later MLflow calls of its caller at another store)."""
+    if not uri:
+        yield
+        return
+    from mlflow.tracking._model_registry import utils as registry
+    from mlflow.tracking._tracking_service import utils as tracking
+
+    names = ("MLFLOW_TRACKING_URI", "MLFLOW_REGISTRY_URI")
+    env, saved = {n: os.environ.get(n) for n in names}, (tracking._tracking_uri, registry._registry_uri)
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_registry_uri(uri)
+    try:
+        yield
+    finally:
+        mlflow.set_tracking_uri(saved[0])
+        registry._registry_uri = saved[1]
+        for name, value in env.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value

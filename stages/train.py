@@ -4,10 +4,10 @@
 In: ``paths.profiles`` (``impulse``), ``paths.index`` (the phrase labels, row ``i`` describing profile ``i``),
 ``paths.norm_stats`` (the reference scale in newtons of the logged model), and for the SBERT models
 ``paths.phrase_embeddings``; params ``<MODEL>``, ``binary`` (binary models), ``train`` (``threads``, ``precision``,
-``random_draws``), and what the logged model translates with (``preprocess``, ``translate``, ``embed.sbert_model``).
-Out: ``<paths.models>/<MODEL>/`` (``config.json`` + weights), written atomically: the models the ``translate`` /
-``describe`` commands load. With tracking on, the run also logs the model as an MLflow pyfunc model and registers it
-as ``forcelang-<MODEL>`` (``mlflow_models``; :mod:`forcelang.mlflow_model`).
+``random_draws``, ``device``: the one fit runs there), and what the logged model translates with (``preprocess``,
+``translate``, ``embed.sbert_model``). Out: ``<paths.models>/<MODEL>/`` (``config.json`` + weights), written
+atomically: the models the ``translate`` / ``describe`` commands load. With tracking on, the run also logs the model
+as an MLflow pyfunc model and registers it as ``forcelang-<MODEL>`` (``mlflow_models``; :mod:`forcelang.mlflow_model`).
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ def main(model: str = typer.Argument(..., help="a model params.yaml declares und
         if hasattr(translator, "loss_"):  # the neural models' last full-batch training loss
             metrics["final_loss"] = translator.loss_
         run.log_metrics(metrics)
-        if "precision" in translator.params:  # the neural models: train.precision as resolved on this machine
-            run.set_tags({"precision": translator.params["precision"]})
+        if "precision" in translator.params:  # the neural models: train.precision / train.device as resolved here
+            run.set_tags({"precision": translator.params["precision"], "device": translator.device_})
         logged = run.log_translator(out, model=model, params=params, norm_stats=paths["norm_stats"])
         if logged is None:  # no MLflow model (mlflow_models.log false, tracking off): the files as run artifacts
             run.log_artifacts(out, artifact_path=f"models/{model}")

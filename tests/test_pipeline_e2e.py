@@ -140,7 +140,7 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
 
     from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=uri)
+    client = MlflowClient(tracking_uri=uri, registry_uri=uri)  # registry: else the process's, not this store's
     experiment = client.get_experiment_by_name("forcelang")
     runs = client.search_runs([experiment.experiment_id], max_results=100)
     kinds = {r.info.run_id: r.data.tags.get("forcelang.kind") for r in runs}
