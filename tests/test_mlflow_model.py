@@ -214,10 +214,10 @@ def test_translate_takes_a_model_uri_as_well_as_a_folder(project, tmp_path, monk
 
     result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-NOPE/latest")
     assert result.exit_code == 1 and "forcelang-NOPE" in result.output and "Traceback" not in result.output
-    import mlflow  # loading from the project's store left this process's MLflow URIs as they were
+    import mlflow  # loading from the project's store (the CLI's URI ends in ?timeout=) left the process's URIs alone
 
     assert "MLFLOW_REGISTRY_URI" not in os.environ and "MLFLOW_TRACKING_URI" not in os.environ
-    assert str(project) not in mlflow.get_registry_uri() and str(project) not in mlflow.get_tracking_uri()
+    assert "timeout=" not in mlflow.get_registry_uri() and "timeout=" not in mlflow.get_tracking_uri()
 
 
 @pytest.mark.slow
