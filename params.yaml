@@ -1,10 +1,11 @@
 # forcelang parameters. Every stage reads its section; dvc.yaml lists the exact keys each stage depends on,
 # so changing a value reruns only the stages that read it.  `dvc exp run -S DAE_B.latent_dim=32` etc.
-# The defaults behave like the authors' released code, which made the paper's figures (SPEC §9); each of the
+# The defaults behave like the authors' released code, which made the paper's figures (docs/method.md §9); each of the
 # project's own variants is a named choice, off by default (params/improvements.yaml turns them on together).
 
 data:
-  raw_dir: data/raw              # one folder per participant (SPEC §2); point this at your lab's data
+  raw_dir: data/raw              # one folder per participant (docs/method.md §2): the paper's 8 digitized participants
+                                 # as shipped (data/raw/README.md); data/simulated is a simulated study; or your lab's data
   procedures: [phrase_to_force]  # which procedures feed the models (phrase_to_force, force_to_phrase)
   on_invalid: fail               # fail: report every problem and stop | skip: drop invalid trials, log them
   max_force_newtons: 1000.0      # a sample with |fx|, |fy| or |fz| above this is implausible (another unit?): an
@@ -26,9 +27,9 @@ metrics:
   direction_join: space          # DirSim text: "down forward" (authors' code) | and: "down and forward"
 
 binary:
-  vector: data_words             # data_words: 2 slots one-hot over the data's sorted word list (authors' code) | mvv62: SPEC §4's fixed 62-d vector
+  vector: data_words             # data_words: 2 slots one-hot over the data's sorted word list (authors' code) | mvv62: docs/method.md §4's fixed 62-d vector
 
-# ---- models (SPEC §5) ----
+# ---- models (docs/method.md §5) ----
 # Every translator, declared once as NAME: architecture (forcelang/models/<architecture>.py) under its phrase encoding.
 # dvc.yaml's train / evaluate matrices, the round trip and the report all derive from this list; the NAME section
 # below holds every hyperparameter of the model (docs/architecture.md: "Adding a model").
@@ -45,7 +46,7 @@ SVM_KNN:
 
 DMLP_B:
   hidden: [512, 128]
-  activation_force_to_phrase: silu   # silu (authors' code) | relu (SPEC §5's text)
+  activation_force_to_phrase: silu   # silu (authors' code) | relu (the paper's text)
   dropout_force_to_phrase: 0.0
   dropout_phrase_to_force: 0.1       # authors' code: ReLU + Dropout(0.1) after both hidden layers
   ce_scale: vector_mean              # vector_mean: slot cross-entropies / vector length (authors' code) | slot_sum
@@ -116,7 +117,7 @@ train:
                                  # split as its own fit would end (same init and draws; float rounding apart) | auto: on
                                  # for cuda, off for cpu (no faster per split on a CPU) | true | false (README: Performance)
 
-# ---- experiments (SPEC §7) ----
+# ---- experiments (docs/method.md §7) ----
 eval:
   settings: [in_distribution, ood_modifier, ood_direction]   # which experiments run (loso: see README)
   seed: 0                        # seeds the split generator
@@ -138,7 +139,7 @@ eval:
     participants: all
 
 translate:
-  sigma: 0.45                    # open-vocabulary threshold on SBERT cosine (SPEC §4): commands score >= 0.49, chatter <= 0.38 (MiniLM); >= 0.52, <= 0.20 (mpnet)
+  sigma: 0.45                    # open-vocabulary threshold on SBERT cosine (docs/method.md §4): commands score >= 0.49, chatter <= 0.38 (MiniLM); >= 0.52, <= 0.20 (mpnet)
   direction_join: and            # open-vocabulary candidates "Move slightly down and forward." (authors' arbitrary_sentence_warpper) | space
   differentiator: savgol         # force = d(impulse)/dt of a predicted impulse: savgol (Savitzky-Golay derivative, no end
                                  # spike) | difference (first difference, then a moving average over `smooth` steps)

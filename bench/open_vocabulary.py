@@ -1,4 +1,4 @@
-"""The open-vocabulary mapping of SPEC §4 for a few commands and chatter: nearest MVV sentence and its cosine, for
+"""The open-vocabulary mapping of docs/method.md §4 for a few commands and chatter: nearest MVV sentence and its cosine, for
 each encoder (MiniLM, all-mpnet-base-v2) and each rendering of compound directions ("down forward", "down and
 forward"). Needs ``forcelang fetch-sbert`` for mpnet.
 

@@ -1,7 +1,7 @@
 """This project's half of the side-by-side with the authors' released code: the default pipeline on chosen splits.
 
 Run from a checkout whose ``dvc repro embed embed_words splits@...`` has run on the data to compare (e.g.
-``data.raw_dir: ../shared/data/digitized``), or name such a checkout with ``--root``. Picks the named splits of each
+the shipped ``data/raw``), or name such a checkout with ``--root``. Picks the named splits of each
 setting from ``<paths.splits>/<setting>.json``, writes them with their trials' (participant, trial) keys to
 ``OUT/splits.json`` (what the external runner of the authors' code reads), evaluates every model on them with
 ``forcelang.evaluate.evaluate_setting`` (params.yaml as it is) and writes ``OUT/results.csv``

@@ -82,7 +82,7 @@ def simulate(
     participants: int = typer.Option(10, "--participants", "-n", min=1, help="Number of simulated participants."),
     seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives byte-identical files."),
 ) -> None:
-    """Write a simulated study in the raw layout (SPEC §2)."""
+    """Write a simulated study in the raw layout (docs/method.md §2)."""
     from forcelang.simulate import simulate_study
 
     folders = simulate_study(out, participants=participants, seed=seed)

@@ -1,4 +1,4 @@
-"""The authors' released code as params: what ``params.yaml`` must say for the pipeline to behave like it (SPEC §9).
+"""The authors' released code as params: what ``params.yaml`` must say for the pipeline to behave like it (docs/method.md §9).
 
 Where it sits: the report states, for the run it describes, which of these the params depart from (so a reader knows
 whether a figure is the paper's configuration or a variant), and the tests check that ``params.yaml`` as shipped
@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 from forcelang.models import declared
 
-#: The models of the authors' code (SPEC §5); a run that does not declare one of them is compared without it.
+#: The models of the authors' code (docs/method.md §5); a run that does not declare one of them is compared without it.
 AUTHORS_MODELS = ("SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_S")
 
 AUTHORS_CODE: dict[str, Any] = {

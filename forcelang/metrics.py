@@ -1,4 +1,4 @@
-"""The five evaluation metrics of SPEC §6 and the metric word table.
+"""The five evaluation metrics of docs/method.md §6 and the metric word table.
 
 Where it sits: the ``embed_words`` stage encodes ``forcelang.phrases.metric_words()`` once with the metric encoder
 (``metrics.sbert_model``) into ``data/processed/word_embeddings.npz``; :class:`WordTable` reads it back, and

@@ -2,7 +2,7 @@
 
 Where it sits: at the very start of the data flow, beside ``forcelang simulate`` and ``import-pickles``:
 ``SRC -> validate -> data/raw/<id>/{trials,forces}.csv``; the next ``dvc repro`` reruns the pipeline from ``ingest``
-because ``data.raw_dir`` is one of its deps. SRC is a participant folder in the raw layout (SPEC §2) or a folder of
+because ``data.raw_dir`` is one of its deps. SRC is a participant folder in the raw layout (docs/method.md §2) or a folder of
 the authors' per-trial pickles for one user (converted by :func:`forcelang.rawdata.import_pickles` into a scratch
 folder first).
 

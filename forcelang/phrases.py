@@ -42,7 +42,7 @@ _EPS = 1e-12
 #: ``binary.vector`` choices. ``data_words`` (default) is the authors' code as ``notebooks/results.ipynb`` ran it:
 #: two slots (the modifier, the direction words joined by a space), each one-hot over the data set's sorted word list
 #: (``np.unique`` of both columns, "" included), decoded by an argmax over every word of the slot. ``mvv62`` is
-#: SPEC §4's fixed vector: two slots over "" + the 12 modifiers + the 18 directions, decoded over the words valid
+#: docs/method.md §4's fixed vector: two slots over "" + the 12 modifiers + the 18 directions, decoded over the words valid
 #: for each slot.
 BINARY_VECTORS: tuple[str, ...] = ("data_words", "mvv62")
 
@@ -440,7 +440,7 @@ def metric_words(join: str = vocab.DEFAULT_JOIN) -> list[str]:
 def open_vocabulary(
     texts: Sequence[str], *, encoder: "SentenceTransformer", table: PhraseTable, sigma: float
 ) -> list[tuple[Phrase, float]]:
-    """SPEC §4: each text maps to its most similar MVV phrase when the cosine similarity exceeds ``sigma``,
+    """docs/method.md §4: each text maps to its most similar MVV phrase when the cosine similarity exceeds ``sigma``,
     else to the empty phrase; returns ``(phrase, similarity to the best MVV phrase)`` per text."""
     sims = table.similarities(sbert.encode(encoder, list(texts)))
     best = np.argmax(sims, axis=1)

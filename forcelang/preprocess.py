@@ -1,6 +1,6 @@
-"""From raw force samples to model inputs (SPEC §3): optional scaling, trim / zero-end / resample, impulse.
+"""From raw force samples to model inputs (docs/method.md §3): optional scaling, trim / zero-end / resample, impulse.
 
-The defaults are the authors' ``Dataset.load`` (SPEC §9): no scaling, samples with ``t < T`` kept, the last kept
+The defaults are the authors' ``Dataset.load`` (docs/method.md §9): no scaling, samples with ``t < T`` kept, the last kept
 sample zeroed and a zero appended at ``T``, linear interpolation to ``N`` instants, cumulative sum times ``T / N``.
 
 Data flow: ``data/interim/trials.parquet`` -> :func:`normalize` (stage ``normalize``) ->

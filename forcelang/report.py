@@ -1,4 +1,4 @@
-"""The report of SPEC §8: tables, 95% intervals, heatmaps, example translations and ``reports/README.md``.
+"""The report of docs/method.md §8: tables, 95% intervals, heatmaps, example translations and ``reports/README.md``.
 
 Where it sits: last stage of the pipeline. ``python -m stages.report`` reads every
 ``<paths.eval>/<setting>/<MODEL>/{splits.parquet, trials.parquet, predictions.npz}`` of ``eval.settings`` x the
@@ -244,9 +244,9 @@ def configuration(params: Mapping[str, Any], encoders: Mapping[str, str],
              f"- training device (`train.device`): {params['train']['device']}{ran_on}"]
     departures = faithful.deviations(params)
     if not departures:
-        lines.append("- every other param as the authors' released code (SPEC §9): this is the paper's configuration")
+        lines.append("- every other param as the authors' released code (docs/method.md §9): this is the paper's configuration")
     else:
-        lines.append("- departs from the authors' released code (SPEC §9) in: " + "; ".join(
+        lines.append("- departs from the authors' released code (docs/method.md §9) in: " + "; ".join(
             f"`{key}: {ours}` (code: {theirs})" for key, (ours, theirs) in departures.items()))
     return lines + [""]
 

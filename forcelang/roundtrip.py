@@ -2,7 +2,7 @@
 
 Where it sits: after the ``train_{b,s}@MODEL`` stages. ``python -m stages.roundtrip`` loads
 ``<paths.models>/<MODEL>/`` for each declared model (``params.yaml``'s ``models``), translates every MVV phrase
-(SPEC §1: 13 x 18 + the empty phrase) to an impulse profile with each model (the *translator*), describes each profile back with each model (the *describer*, the translator itself
+(docs/method.md §1: 13 x 18 + the empty phrase) to an impulse profile with each model (the *translator*), describes each profile back with each model (the *describer*, the translator itself
 included) and writes ``paths.roundtrip``: one row per (translator, describer) with the number of phrases and
 the share whose modifier, direction, and both come back. The report stage shows it as a table.
 

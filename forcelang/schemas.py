@@ -1,4 +1,4 @@
-"""Pandera schemas of the two raw CSV files of a participant folder (SPEC §2): ``trials.csv`` and ``forces.csv``.
+"""Pandera schemas of the two raw CSV files of a participant folder (docs/method.md §2): ``trials.csv`` and ``forces.csv``.
 
 They hold the per-cell rules (types, finite numbers, MVV words, known procedures) and the uniqueness of trial ids;
 ``forcelang.rawdata.validation`` reads the files as text, validates them here with ``lazy=True`` so that every

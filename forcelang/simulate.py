@@ -1,4 +1,4 @@
-"""The built-in simulated study: participant folders in the raw layout (SPEC §2), made by ``forcelang simulate``.
+"""The built-in simulated study: participant folders in the raw layout (docs/method.md §2), made by ``forcelang simulate``.
 
 It sits at the very start of the data flow (``simulate -> data/raw -> ingest``) and stands in for a lab's
 recordings so that the pipeline runs out of the box. Everything is drawn from ``numpy.random.default_rng`` seeded
@@ -9,7 +9,7 @@ What is simulated, per participant:
 
 - traits: strength (the peak force of a plain push), tempo (the length of a plain push), a sensor bias per
   axis, sensor noise, tremor, and a nominal sampling rate of 70-100 Hz (enough for the smooth pulses
-  and the 64 Hz grid of SPEC §3, and it keeps the shipped data small); the clock is jittered (intervals of
+  and the 64 Hz grid of docs/method.md §3, and it keeps the shipped data small); the clock is jittered (intervals of
   2-25 ms, log-normal around the nominal one), stamped to the millisecond, and occasionally drops a sample;
 - ``phrase_to_force`` (42 trials): trials 0-5 are the six basic directions in a random order without modifier,
   trials 6-41 random compositions (optional modifier + mostly compound direction) rendered as varied natural
@@ -99,7 +99,7 @@ def simulate_study(out: str | os.PathLike, *, participants: int = 10, seed: int 
 
 
 def simulate_participant(rng: np.random.Generator) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """One participant's ``trials.csv`` and ``forces.csv`` tables (SPEC §2 columns, rows in trial order)."""
+    """One participant's ``trials.csv`` and ``forces.csv`` tables (docs/method.md §2 columns, rows in trial order)."""
     person = _draw_participant(rng)
     trial_rows, force_tables = [], []
     for trial, (modifier, direction) in enumerate(_provided_phrases(rng)):

@@ -1,4 +1,4 @@
-"""Train/test splits of the experiments (SPEC §7, plus ``loso``), made once so that every model sees the same ones.
+"""Train/test splits of the experiments (docs/method.md §7, plus ``loso``), made once so that every model sees the same ones.
 
 Where it sits: the ``splits@SETTING`` stage reads ``paths.index`` and the ``eval:`` params and writes
 ``<paths.splits>/<setting>.json`` = ``{setting: [{"name", "held_out", "train": [row...], "test": [row...]}]}``; every

@@ -1,7 +1,7 @@
 """The Python API behind ``forcelang translate`` and ``forcelang describe``: trained translators used on new input.
 
 Where it sits: at the end of the data flow, ``train_{b,s}@MODEL -> models/<MODEL>/ -> ForceLanguage``.
-``translate`` maps an open-vocabulary text to its MVV phrase (SPEC §4: SBERT similarity above ``translate.sigma``,
+``translate`` maps an open-vocabulary text to its MVV phrase (docs/method.md §4: SBERT similarity above ``translate.sigma``,
 else the empty phrase) and the phrase to a force profile in newtons (the model's steps, 256 by default);
 ``describe`` reads a force recording, preprocesses it exactly as the pipeline does (``preprocess.*``) and returns
 the model's phrase.
@@ -184,7 +184,7 @@ class ForceLanguage:
         return self._encoder
 
     def map_texts(self, texts: Sequence[str]) -> list[tuple[Phrase, float]]:
-        """SPEC §4 open-vocabulary mapping of each text: ``(MVV phrase or empty, best similarity)``."""
+        """docs/method.md §4 open-vocabulary mapping of each text: ``(MVV phrase or empty, best similarity)``."""
         sigma = float(self.params["translate"]["sigma"])
         return open_vocabulary(list(texts), encoder=self.encoder(), table=self.phrase_table(), sigma=sigma)
 
@@ -289,7 +289,7 @@ def read_recordings(path: str | os.PathLike) -> list[tuple[str | None, int | Non
     that ingest uses (:func:`forcelang.rawdata.read_forces`); the file is only read.
 
     A file whose header names neither ``procedure`` nor ``trial`` is one recording with columns ``t,fx,fy,fz``
-    (procedure and trial None); otherwise it must be a raw ``forces.csv`` (SPEC §2) and each trial is one recording,
+    (procedure and trial None); otherwise it must be a raw ``forces.csv`` (docs/method.md §2) and each trial is one recording,
     in (procedure, trial) order. Problems name this file, its rows and columns; raises :class:`RawDataError`
     listing all of them.
     """

@@ -1,4 +1,4 @@
-"""The Minimal Viable Vocabulary (SPEC §1): modifier and direction words, axes (and their plot colours), and phrase
+"""The Minimal Viable Vocabulary (docs/method.md §1): modifier and direction words, axes (and their plot colours), and phrase
 text rendering.
 
 Everything downstream names words exactly as here. A phrase is a pair ``(modifier, direction)`` where either
@@ -44,7 +44,7 @@ def direction_words(direction: str) -> list[str]:
 
 
 #: How a compound direction reads as text (params ``embed.direction_join`` / ``metrics.direction_join``):
-#: ``space`` = the authors' code ("down forward", SPEC §9, the default), ``and`` = SPEC §1 ("down and forward").
+#: ``space`` = the authors' code ("down forward", docs/method.md §9, the default), ``and`` = docs/method.md §1 ("down and forward").
 DIRECTION_JOINS: dict[str, str] = {"space": " ", "and": " and "}
 DEFAULT_JOIN = "space"
 
@@ -58,7 +58,7 @@ def _joiner(join: str) -> str:
 
 def direction_text(direction: str, join: str = DEFAULT_JOIN) -> str:
     """Direction as text: ``"down-forward"`` -> ``"down forward"`` (``join="space"``, the authors' code) or
-    ``"down and forward"`` (``join="and"``, SPEC §1)."""
+    ``"down and forward"`` (``join="and"``, docs/method.md §1)."""
     return _joiner(join).join(direction_words(direction))
 
 
@@ -97,7 +97,7 @@ def compound_direction(first: str, second: str = "") -> str:
 def phrase_text(modifier: str, direction: str, join: str = DEFAULT_JOIN) -> str:
     """SBERT rendering of a phrase: ``"Move {modifier} {direction words}."``, the direction words joined as
     ``join`` says (``space``: "Move slightly down forward.", the authors' ``merge_phrase``; ``and``: "Move slightly
-    down and forward.", SPEC §4).
+    down and forward.", docs/method.md §4).
 
     No double spaces when a word is empty (the authors' code leaves one, "Move  forward."; the sentence encoders'
     tokenizers split on whitespace, so both spellings give the same tokens); the empty phrase is ``""``.

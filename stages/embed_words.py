@@ -1,4 +1,4 @@
-"""Stage ``embed_words``: the metric encoder's vectors of the words ModSim / DirSim compare (SPEC §6).
+"""Stage ``embed_words``: the metric encoder's vectors of the words ModSim / DirSim compare (docs/method.md §6).
 
 In: params ``metrics.sbert_model``, ``metrics.direction_join``. Out: ``paths.word_embeddings`` with
 ``word`` ("" + the 12 modifiers + the 18 direction texts such as "left up"), ``vector`` float32 (31, D), ``model`` and

@@ -46,7 +46,7 @@ def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
 def log_setting(run: tracking.StageRun, setting: str, model: str, split_means, order: list[str]) -> None:
     """One nested run per (setting, model): per-split metrics as steps (in split order), means as summaries.
 
-    The per-split series use the bare metric names (``PhraseSim`` at step i); the summaries the SPEC names
+    The per-split series use the bare metric names (``PhraseSim`` at step i); the summaries docs/method.md §8 names
     (``in_distribution.DAE_B.PhraseSim``), which the stage and pipeline runs carry too.
     """
     step = {name: i for i, name in enumerate(order)}

@@ -1,4 +1,4 @@
-"""Stage ``ingest``: validate every participant folder under ``data.raw_dir`` and collect the trials (SPEC §2).
+"""Stage ``ingest``: validate every participant folder under ``data.raw_dir`` and collect the trials (docs/method.md §2).
 
 In: ``<data.raw_dir>/<participant>/{trials,forces}.csv`` (only read). Out: ``paths.trials`` (one row per trial with
 its raw samples) and, always, ``paths.ingest_issues`` (header only when the data is clean).

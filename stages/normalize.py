@@ -1,4 +1,4 @@
-"""Stage ``normalize``: keep ``data.procedures`` and scale each participant's forces (SPEC §3).
+"""Stage ``normalize``: keep ``data.procedures`` and scale each participant's forces (docs/method.md §3).
 
 In: ``paths.trials``. Out: ``paths.normalized`` (forces / scale) and ``paths.norm_stats``
 (``participant,method,scale``, the numbers that map back to newtons).

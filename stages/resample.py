@@ -1,7 +1,7 @@
 """Stage ``resample``: trim / zero-end / resample every normalized trial and integrate it to an impulse profile.
 
 In: ``paths.normalized``, ``paths.norm_stats``. Out: ``paths.profiles`` (``impulse``, ``force``, ``t``) and
-``paths.index`` (one row per profile), SPEC §3.
+``paths.index`` (one row per profile), docs/method.md §3.
 """
 
 from __future__ import annotations

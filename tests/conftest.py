@@ -1,5 +1,5 @@
-"""Shared test helpers: the repository's params, a synthetic study, raw participant folders (SPEC §2), the digitized
-real data, and the MLflow UI as ``make mlflow-ui`` serves it (``mlflow_ui``).
+"""Shared test helpers: the repository's params, a synthetic study, raw participant folders (docs/method.md §2), the
+shipped data (the paper's digitized participants), and the MLflow UI as ``make mlflow-ui`` serves it (``mlflow_ui``).
 
 Import the plain helpers in a test module with ``from conftest import repo_params, synthetic_study, DIGITIZED``;
 the ``make_participant`` fixture writes a small valid participant under ``tmp_path``.
@@ -32,16 +32,16 @@ TRIALS_HEADER = ("procedure", "trial", "phrase", "modifier", "direction")
 FORCES_HEADER = ("procedure", "trial", "t", "fx", "fy", "fz")
 
 REPO = Path(__file__).resolve().parents[1]
-#: The digitized data set beside the repository (8 participants); CI always has ``../shared``.
-DIGITIZED = REPO.parent / "shared" / "data" / "digitized"
+#: The shipped data: the paper's 8 digitized participants, in the repository (data/raw/README.md).
+DIGITIZED = REPO / "data" / "raw"
 
 Row = Sequence[Any] | Mapping[str, Any]
 
 
 @pytest.fixture(scope="session")
 def digitized() -> Path:
-    """The digitized real data (``../shared/data/digitized``); its absence is a failure, not a skip: CI has it."""
-    assert DIGITIZED.is_dir(), f"{DIGITIZED} is missing: the tests need ../shared beside the repository"
+    """The shipped digitized data (``data/raw``); its absence is a failure, not a skip: every clone has it."""
+    assert DIGITIZED.is_dir(), f"{DIGITIZED} is missing: the shipped data is part of the repository"
     return DIGITIZED
 
 

@@ -1,4 +1,4 @@
-"""SPEC §9: ``params.yaml`` as shipped behaves like the authors' released code, item by item, on hand-computed cases.
+"""docs/method.md §9: ``params.yaml`` as shipped behaves like the authors' released code, item by item, on hand-computed cases.
 
 The preprocessing (strict trim, no scaling) is checked in ``test_preprocess.py``, the nearest-trial k-NN and the
 ``i / 255`` ramp in ``models/test_svm_knn.py``; this file holds the params contract, the phrase vector, the phrase loss and

@@ -1,4 +1,4 @@
-"""Metrics of SPEC §6 on hand-computed cases."""
+"""Metrics of docs/method.md §6 on hand-computed cases."""
 
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def test_empty_and_unknown_words(table):
 
 
 def test_dirsim_looks_up_direction_text_joined_as_the_table_says():
-    # SPEC §9: the authors' DirSim encodes the direction words joined by a space ("left up")
+    # docs/method.md §9: the authors' DirSim encodes the direction words joined by a space ("left up")
     assert "left up" in metric_words() and "left and up" in metric_words("and")
     vectors = [[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]
     spaced = WordTable(words=["", "left up", "left"], vectors=vectors, model="h")

@@ -1,4 +1,4 @@
-"""Phrase encodings (SPEC §4): binary vector round trip, text rendering, the SBERT phrase table, open vocabulary."""
+"""Phrase encodings (docs/method.md §4): binary vector round trip, text rendering, the SBERT phrase table, open vocabulary."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def test_encode_rejects_a_word_in_the_wrong_slot():
     ],
 )
 def test_phrase_text_rendering(phrase, text):
-    # SPEC §9: the authors' merge_phrase joins the direction words with a space; "and" is the variant
+    # docs/method.md §9: the authors' merge_phrase joins the direction words with a space; "and" is the variant
     assert vocab.phrase_text(*phrase) == text
     assert vocab.phrase_text(*phrase, "and") == text.replace("down forward", "down and forward").replace(
         "left up", "left and up")

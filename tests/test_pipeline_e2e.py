@@ -125,7 +125,7 @@ def test_one_settings_params_rerun_only_that_setting(project):
 def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     """Tracking is switched on for this second repro only (``tracking.*`` is no stage's param), into a temporary
     SQLite store: the pipeline run holds one run per executed stage, evaluation stages a nested run per
-    (setting, model) with per-split steps and SPEC-named summaries, train and report their artifacts."""
+    (setting, model) with per-split steps and summaries named as in docs/method.md §8, train and report their artifacts."""
     params = yaml.safe_load((project / "params.yaml").read_text())
     params["DAE_S"]["lr"] = 0.002
     params["tracking"]["enabled"] = True

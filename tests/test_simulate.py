@@ -1,4 +1,4 @@
-"""The built-in simulated study (forcelang.simulate): determinism, the SPEC §2 layout, counts and plausibility."""
+"""The built-in simulated study (forcelang.simulate): determinism, the docs/method.md §2 layout, counts and plausibility."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Splits of SPEC §7 + loso: stable for a seed, OOD/loso sides disjoint, clear errors."""
+"""Splits of docs/method.md §7 + loso: stable for a seed, OOD/loso sides disjoint, clear errors."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The vocabulary (SPEC §1): the MVV, direction vectors, and how phrases are rendered as text."""
+"""The vocabulary (docs/method.md §1): the MVV, direction vectors, and how phrases are rendered as text."""
 
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ encoding::
       binary: {SVM_KNN: svm_knn, DMLP_B: dmlp, DAE_B: dae}   # the binary phrase vector (section `binary`)
       sbert: {DMLP_S: dmlp, DAE_S: dae}                      # SBERT vectors of the embed stage's phrase table
 
-``NAME`` is the SPEC model name, its hyperparameter section in ``params.yaml``, its ``models/NAME/`` folder and its
+``NAME`` is the model name (docs/method.md §5), its hyperparameter section in ``params.yaml``, its ``models/NAME/`` folder and its
 stages (``train_b@NAME``, ``evaluate_b@SETTING-NAME``; ``_s`` for SBERT). ``architecture`` names the module
 ``forcelang/models/<architecture>.py``, whose ``MODEL`` class implements :class:`~forcelang.models.base.Translator`.
 ``dvc.yaml``'s matrices, the stages, the round trip and the report all read the models from here.

@@ -1,4 +1,4 @@
-"""The translator interface every model implements (SPEC §5), and the checks and config files all models share.
+"""The translator interface every model implements (docs/method.md §5), and the checks and config files all models share.
 
 Where it sits: ``forcelang.models.make_model`` builds a :class:`Translator` from its ``params.yaml`` section; the
 ``train`` and ``evaluate`` stages call :meth:`Translator.fit`, the two translation directions, and :meth:`save`;
@@ -35,7 +35,7 @@ PhraseVectors = BinaryVector | PhraseTable
 class Translator(abc.ABC):
     """force <-> phrase translator: ``fit`` on paired data, then translate either way.
 
-    ``name`` is the SPEC model name (``DAE_B``), also its ``params.yaml`` section and its ``models/<name>/`` folder;
+    ``name`` is the model name (docs/method.md §5) (``DAE_B``), also its ``params.yaml`` section and its ``models/<name>/`` folder;
     ``phrase_vectors`` says how it sees phrases (a :class:`BinaryVector` for the ``binary`` models, a
     :class:`PhraseTable` for the ``sbert`` ones, as ``params.yaml``'s ``models`` declares).
     """

@@ -1,4 +1,4 @@
-"""DAE (SPEC §5; DAE_B, DAE_S): a force autoencoder and a phrase autoencoder that share a latent space.
+"""DAE (docs/method.md §5; DAE_B, DAE_S): a force autoencoder and a phrase autoencoder that share a latent space.
 
 Nets (``hidden = [512, 128]``, ``latent_dim = 16``, ReLU after every hidden layer, none on the latent or the output;
 ``F = 3 * steps`` force values, ``P`` = the binary vector's length or the SBERT dimension)::
@@ -7,7 +7,7 @@ Nets (``hidden = [512, 128]``, ``latent_dim = 16``, ReLU after every hidden laye
     phrase_encoder: P -> 512 -> 128 -> 16        phrase_decoder: 16 -> 128 -> 512 -> P
 
 Dropout (``dropout``, 0.1) follows every hidden layer of all four nets (``dropout_nets: all``, the authors'
-``DualAutoencoderModel``) or of the two encoders only (``dropout_nets: encoders``, SPEC §5's text). Force inputs are
+``DualAutoencoderModel``) or of the two encoders only (``dropout_nets: encoders``, the paper's text). Force inputs are
 multiplied by ``U(1 - noise, 1 + noise)`` each epoch; reconstruction and translation targets are the clean inputs.
 
 Loss per epoch (full batch), :func:`dae_loss`: ``k_r L_rec + k_z L_con + k_t L_trans`` with

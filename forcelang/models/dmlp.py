@@ -1,4 +1,4 @@
-"""DMLP (SPEC §5; DMLP_B, DMLP_S): two independent MLPs, one per translation direction, with no shared latent.
+"""DMLP (docs/method.md §5; DMLP_B, DMLP_S): two independent MLPs, one per translation direction, with no shared latent.
 
 Nets (``hidden = [512, 128]``, nothing on the output; ``F = 3 * steps``, ``P`` = the binary vector's length or the
 SBERT dimension), as the authors' ``MLPModel``::

@@ -1,4 +1,4 @@
-"""SVM_KNN (architecture ``svm_knn``), the paper's non-neural baseline (SPEC §5), as the authors' ``SVMKNNModel``
+"""SVM_KNN (architecture ``svm_knn``), the paper's non-neural baseline (docs/method.md §5), as the authors' ``SVMKNNModel``
 by default.
 
 force -> phrase: the final impulse J(T) in R^3 feeds one RBF SVC (``C``, ``gamma``) per slot of the binary phrase

@@ -1,4 +1,4 @@
-"""Raw participant data (SPEC §2): validation, loading, fingerprints and the importer of the authors' pickles.
+"""Raw participant data (docs/method.md §2): validation, loading, fingerprints and the importer of the authors' pickles.
 
 Data flow: ``pickles --import_pickles--> data/raw/<participant>/{trials,forces}.csv --load_raw--> ingest ->
 data/interim/trials.parquet -> normalize -> ...``. One module per job:

@@ -1,4 +1,4 @@
-"""The importer of the authors' per-trial pickle release (SPEC §2): ``*.pkl`` trials -> participant folders.
+"""The importer of the authors' per-trial pickle release (docs/method.md §2): ``*.pkl`` trials -> participant folders.
 
 Where it sits: before ``raw``: ``forcelang import-pickles`` (and ``add-participant`` for a pickle release) writes
 ``data/raw/pNN/{trials,forces}.csv`` from the pickles, which ``ingest`` then reads like any other participant. The

@@ -21,7 +21,7 @@ from forcelang.vocab import FORCE_AXES
 
 #: A trial whose samples span more than this many T, or whose median time step is over _MS_STEP seconds (judged
 #: on trials of at least _MS_MIN_SAMPLES samples: two samples far apart are a short recording, not a unit), reads
-#: as a clock in milliseconds (SPEC §2 asks for seconds; the digitized trials last 0.2-6.8 s, steps 0.3-11 ms).
+#: as a clock in milliseconds (docs/method.md §2 asks for seconds; the digitized trials last 0.2-6.8 s, steps 0.3-11 ms).
 _MS_SPAN_FACTOR = 10.0
 _MS_STEP = 1.0
 _MS_MIN_SAMPLES = 5
@@ -165,7 +165,7 @@ def trial_failures(forces: pd.DataFrame, keyed: bool, keys: np.ndarray, limits: 
         if span[i] > _MS_SPAN_FACTOR * limits.duration or (count[i] >= _MS_MIN_SAMPLES and step[i] > _MS_STEP):
             rows.append((index, "t", "unit", start[i], f"time looks like milliseconds, not seconds{within}: the "
                          f"samples span {span[i]:g} with a median step of {step[i]:g}; expected t in seconds "
-                         f"(SPEC §2): a trial under {_MS_SPAN_FACTOR:g} T = {_MS_SPAN_FACTOR * limits.duration:g} "
+                         f"(docs/method.md §2): a trial under {_MS_SPAN_FACTOR:g} T = {_MS_SPAN_FACTOR * limits.duration:g} "
                          f"s long with a median step under {_MS_STEP:g} s"))
         if keyed and not peak[i] >= _NO_FORCE:
             rows.append((index, None, "no_force", peak[i], f"no force recorded{within}: every |fx|, |fy|, |fz| "
@@ -193,6 +193,6 @@ def range_problems(file: str, forces: pd.DataFrame, lines: np.ndarray, keyed: bo
             found = float(values[group["at"].iloc[0]])
             problems.append(Problem(
                 file, int(rows[0]), axis, f"implausible force: expected |{axis}| <= {limits.max_force:g} N "
-                f"(data.max_force_newtons), found {found!r}; forces are in newtons (SPEC §2)" + also(rows, len(group)),
+                f"(data.max_force_newtons), found {found!r}; forces are in newtons (docs/method.md §2)" + also(rows, len(group)),
                 procedure=str(procedure) if keyed else None, trial=int(trial) if keyed else None))
     return problems

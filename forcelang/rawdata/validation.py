@@ -1,4 +1,4 @@
-"""Validate raw CSV tables (SPEC §2): one participant folder's ``trials.csv`` and ``forces.csv``, or one forces
+"""Validate raw CSV tables (docs/method.md §2): one participant folder's ``trials.csv`` and ``forces.csv``, or one forces
 table on its own.
 
 Where it sits: the first step of ``raw -> ingest -> normalize -> ...``. ``data/raw/<participant>/*.csv`` are checked
@@ -59,7 +59,7 @@ class _Layout:
 
 _FORCES_SCHEMA = SCHEMAS[FORCES].to_schema()
 _TRIALS_LAYOUT = _Layout(TRIALS_COLUMNS, SCHEMAS[TRIALS].to_schema())
-#: ``forces``: a raw ``forces.csv`` (SPEC §2); ``recording``: the samples of one recording, ``t,fx,fy,fz``.
+#: ``forces``: a raw ``forces.csv`` (docs/method.md §2); ``recording``: the samples of one recording, ``t,fx,fy,fz``.
 FORCES_LAYOUTS: dict[str, _Layout] = {
     "forces": _Layout(FORCES_COLUMNS, _FORCES_SCHEMA),
     "recording": _Layout(SAMPLE_COLUMNS, _FORCES_SCHEMA.remove_columns(["procedure", "trial"])),
@@ -377,7 +377,7 @@ def read_forces(data: TableData, *, source: str | os.PathLike, layout: str = "fo
 
     ``data``: the table's CSV text, or its bytes as read from a file (checked to be UTF-8 text too), or a data
     frame (its rows numbered as in the CSV it would be written as: header = row 1). ``layout``: ``forces``, a raw
-    ``forces.csv`` (SPEC §2: ``procedure,trial,t,fx,fy,fz``, time increasing within each trial); ``recording``,
+    ``forces.csv`` (docs/method.md §2: ``procedure,trial,t,fx,fy,fz``, time increasing within each trial); ``recording``,
     the samples of one recording (``t,fx,fy,fz``, time increasing); ``either``, a recording when the header names
     neither ``procedure`` nor ``trial``, else ``forces``. Rules that need ``trials.csv`` (every trial listed there)
     are the folder validator's (:func:`validate_participant`). ``duration`` (T, ``preprocess.duration``) and

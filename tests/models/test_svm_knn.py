@@ -1,4 +1,4 @@
-"""SVM_KNN (SPEC §5): SVC per slot on J(T), k-NN phrase -> ramp, exact save/load through skops."""
+"""SVM_KNN (docs/method.md §5): SVC per slot on J(T), k-NN phrase -> ramp, exact save/load through skops."""
 
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def phrase_mean() -> SVMKNN:
     return fit_svm(*synthetic(72, seed=0), knn="phrase_mean", ramp="cumulative")
 
 
-# ---- the authors' SVMKNNModel (SPEC §9), by hand
+# ---- the authors' SVMKNNModel (docs/method.md §9), by hand
 THREE = [(("slightly", "up"), (0.0, 0.0, 1.0)), (("greatly", "up"), (0.0, 0.0, 3.0)), (("greatly", "left"), (-2.0, 0.0, 0.0))]
 
 

@@ -101,7 +101,7 @@ def test_raw_folders_are_not_modified(tmp_path):
 
 # ----------------------------------------------------------------------------------------------- digitized data
 
-DIGITIZED_COUNTS = {  # the table of the digitized data's README
+DIGITIZED_COUNTS = {  # the table of data/raw/README.md
     "p00": (42, 42), "p01": (42, 33), "p02": (42, 35), "p03": (42, 42),
     "p04": (42, 42), "p05": (42, 42), "p06": (42, 42), "p07": (42, 40),
 }

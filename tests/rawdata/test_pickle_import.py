@@ -1,4 +1,4 @@
-"""``import_pickles``: the authors' per-trial pickle release (SPEC §2) -> the raw layout, via a restricted unpickler.
+"""``import_pickles``: the authors' per-trial pickle release (docs/method.md §2) -> the raw layout, via a restricted unpickler.
 
 The tests build such pickles themselves: both procedures, compound directions, empty adverbs, old and new pickle
 protocols, and pickles that try to run code or load other classes (which must be refused without running)."""
