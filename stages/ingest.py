@@ -23,13 +23,13 @@ def main() -> None:
     trials, issues_file = paths["trials"], paths["ingest_issues"]
     with stage_run("ingest", params, keys=["data", "preprocess.duration"]) as run:
         try:
-            table, issues = load_raw(data["raw_dir"], on_invalid=data.get("on_invalid", "fail"),
+            table, issues = load_raw(data["raw_dir"], on_invalid=data["on_invalid"],
                                      duration=params["preprocess"]["duration"], max_force=data["max_force_newtons"])
         except RawDataError as err:
             io.write_csv(issues_file, issues_frame(err.problems))
             run.log_artifact(issues_file)
             print(err, file=sys.stderr)
-            hint = "" if data.get("on_invalid") == "skip" else " or set data.on_invalid: skip"
+            hint = " or set data.on_invalid: skip" if err.skippable and data["on_invalid"] != "skip" else ""
             print(f"ingest: stopped; fix the data{hint} (problems also listed in {issues_file})", file=sys.stderr)
             sys.exit(1)
         io.write_parquet(trials, table)

@@ -160,10 +160,11 @@ def synthetic_study(repeats: int = 6, seed: int = 0, *, steps: int = 256,
 
 def copy_project(dest: Path, *, params: dict | None = None) -> Path:
     """A runnable copy of the project in ``dest`` (the library, the stages, dvc.yaml, params.yaml, the DVC config,
-    a fresh git repository), with ``params`` written as its params.yaml when given; returns ``dest``."""
+    the paper's published values, a fresh git repository; no raw data), with ``params`` written as its params.yaml
+    when given; returns ``dest``."""
     dest.mkdir(parents=True, exist_ok=True)
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-    for folder in ("forcelang", "stages"):
+    for folder in ("forcelang", "stages", "data/published"):
         shutil.copytree(REPO / folder, dest / folder, ignore=ignore)
     for name in ("dvc.yaml", "params.yaml", ".dvcignore"):
         shutil.copy2(REPO / name, dest / name)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from forcelang.rawdata.manifest import MANIFEST, check_manifest
 from forcelang.rawdata.validation import (
     FORCES, TRIALS, CheckedParticipant, Problem, check_participant, limits,
 )
@@ -25,10 +26,13 @@ ISSUE_COLUMNS: tuple[str, ...] = ("participant", "procedure", "trial", "file", "
 
 
 class RawDataError(Exception):
-    """Raw data that does not meet the contract; ``problems`` holds every finding of the pass."""
+    """Raw data that does not meet the contract; ``problems`` holds every finding of the pass. ``skippable``: whether
+    ``data.on_invalid: skip`` would get past them (not for files that differ from the manifest)."""
 
-    def __init__(self, problems: list[Problem], *, summary: str = "problem(s) in the raw data") -> None:
+    def __init__(self, problems: list[Problem], *, summary: str = "problem(s) in the raw data",
+                 skippable: bool = True) -> None:
         self.problems = list(problems)
+        self.skippable = skippable
         lines = [f"{len(self.problems)} {summary}:"] + [str(p) for p in self.problems]
         super().__init__("\n".join(lines))
 
@@ -122,7 +126,7 @@ def validate_path(path: str | Path, *, duration: float | None = None,
         return [Problem(str(path), None, None, f"empty folder: expected {TRIALS} and {FORCES}, or participant "
                                                "subfolders holding them")]
     bounds = limits(duration, max_force)
-    return [p for folder in participant_folders(path)
+    return check_manifest(path) + [p for folder in participant_folders(path)
             for p in check_participant(folder, duration=bounds.duration, max_force=bounds.max_force).problems]
 
 
@@ -132,7 +136,9 @@ def load_raw(raw_dir: str | Path, *, on_invalid: str = "fail", duration: float |
 
     ``on_invalid="fail"`` raises :class:`RawDataError` listing every problem; ``"skip"`` drops the trials with a
     problem (the whole participant for a problem not tied to one trial, e.g. a missing file or bad header) and
-    returns the problems as the issues table. Raises too when nothing valid is left. ``duration`` (T,
+    returns the problems as the issues table. Raises too when nothing valid is left, and, whatever ``on_invalid``,
+    before any data is read when a file listed in ``raw_dir``'s ``SHA256SUMS`` is missing or altered
+    (:mod:`forcelang.rawdata.manifest`). ``duration`` (T,
     ``preprocess.duration``) and ``max_force`` (``data.max_force_newtons``): the plausibility bounds (a trial
     starting at or after T, a force beyond max_force: a problem like any other); the ingest stage passes its params,
     None takes the project's (:func:`forcelang.rawdata.validation.limits`). What ``skip`` keeps, normalize and
@@ -141,6 +147,8 @@ def load_raw(raw_dir: str | Path, *, on_invalid: str = "fail", duration: float |
     if on_invalid not in ("fail", "skip"):
         raise ValueError(f"data.on_invalid must be 'fail' or 'skip', found {on_invalid!r}")
     raw_dir = Path(raw_dir)
+    if altered := check_manifest(raw_dir):
+        raise RawDataError(altered, summary=f"file(s) differ from {raw_dir / MANIFEST}", skippable=False)
     bounds = limits(duration, max_force)
     problems = [] if raw_dir.is_dir() and any(raw_dir.iterdir()) else validate_path(raw_dir)
     tables = []

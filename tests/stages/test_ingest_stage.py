@@ -58,3 +58,21 @@ def test_ingest_stage_fails_on_bad_data_without_writing_a_table(tmp_path):
     assert table["trial"].tolist() == [1]
     assert sorted(pd.read_csv(tmp_path / "work" / "reports" / "ingest_issues.csv")["trial"]) == [0, 2]
     assert tree_digest(raw) == before
+
+
+def test_ingest_stage_stops_on_a_file_that_differs_from_the_manifest_and_names_it(tmp_path):
+    import hashlib
+
+    raw = tmp_path / "raw"
+    write_participant(raw / "p00", *valid_rows(3, 5))
+    files = sorted(raw.rglob("*.csv"))
+    (raw / "SHA256SUMS").write_text("".join(f"{hashlib.sha256(f.read_bytes()).hexdigest()}  "
+                                            f"{f.relative_to(raw).as_posix()}\n" for f in files))
+    assert _run_ingest(tmp_path / "work", raw, "fail").returncode == 0
+    forces = raw / "p00" / "forces.csv"
+    forces.write_text(forces.read_text().replace("-0.5", "-5.0", 1))
+    done = _run_ingest(tmp_path / "work", raw, "skip")
+    assert done.returncode == 1
+    named = [line for line in done.stderr.splitlines() if str(forces) in line]
+    assert len(named) == 1 and "edited or damaged" in named[0]
+    assert "on_invalid" not in done.stderr  # skip would not get past it, so it is not suggested
