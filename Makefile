@@ -7,7 +7,7 @@ PORT   ?= 5000
 export PATH := $(BIN):$(PATH)
 
 MPNET  := .sbert/all-mpnet-base-v2/config.json
-.PHONY: install sbert browser test test-fast repro repro-improvements bench mlflow-ui ui-screenshots serve clean
+.PHONY: install sbert browser test test-fast repro repro-quick repro-improvements bench mlflow-ui ui-screenshots serve clean
 
 install: $(STAMP)
 
@@ -43,6 +43,15 @@ NEEDS_MPNET = grep -Eq '^ *sbert_model: *(sentence-transformers/)?all-mpnet-base
 repro: install
 	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
 	$(BIN)/dvc repro
+
+# Every stage and figure of the protocol on fewer splits and epochs (params/quick.yaml), as the DVC experiment `quick`.
+# params.yaml is put back afterwards (dvc exp run leaves the experiment's values in it), so `make repro` stays the
+# paper's protocol; the workspace keeps the quick run's outputs, whose report says so in its first line.
+repro-quick: install
+	@git diff --quiet -- params.yaml || { echo "make: params.yaml has uncommitted changes; commit or stash them first (repro-quick puts params.yaml back to HEAD)" >&2; exit 1; }
+	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
+	$(BIN)/dvc exp run -n quick $$($(BIN)/forcelang exp-args params/quick.yaml)
+	git checkout -- params.yaml
 
 # The project's own variants together (params/improvements.yaml), as a DVC experiment beside the faithful run.
 repro-improvements: install

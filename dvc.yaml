@@ -259,6 +259,7 @@ stages:
       - ${paths.profiles}
       - ${paths.phrase_embeddings}
       - ${paths.word_embeddings}
+      - ${paths.published}
       - stages/report.py
       - forcelang/io.py
       - forcelang/models/__init__.py
@@ -267,6 +268,8 @@ stages:
       - forcelang/sbert.py
       - forcelang/splits.py
       - forcelang/report.py
+      - forcelang/paper.py
+      - forcelang/rawdata
       - forcelang/roundtrip.py
       - forcelang/faithful.py
       - forcelang/metrics.py

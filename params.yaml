@@ -171,4 +171,5 @@ paths:                           # every file between stages, written once: dvc.
   eval: reports/eval             # <setting>/<MODEL>/
   models: models                 # <MODEL>/
   roundtrip: reports/roundtrip.csv
+  published: data/published/paper.csv  # the paper's 75 heatmap values (data/published/README.md), beside the report's
   report: reports                # metrics.json, results.parquet, figures/, examples.csv, README.md

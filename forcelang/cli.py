@@ -245,7 +245,11 @@ def exp_args(
     def flags(prefix: str, value) -> list[str]:
         if isinstance(value, dict):
             return [f for key, v in value.items() for f in flags(f"{prefix}.{key}" if prefix else str(key), v)]
-        text = yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+        if isinstance(value, list):  # [a,b]: DVC reads the value as YAML, and a space would split the flag
+            text = "[" + ",".join(yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
+                                  for v in value) + "]"
+        else:
+            text = yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
         if any(c.isspace() for c in text):
             raise UserError(f"{file}: {prefix} = {text!r} holds a space; set it with -S by hand")
         return ["-S", f"{prefix}={text}"]

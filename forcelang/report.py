@@ -31,8 +31,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from forcelang import faithful, io, roundtrip, vocab
+from forcelang import faithful, io, paper, roundtrip, vocab
 from forcelang.metrics import LOWER_IS_BETTER, METRICS
+from forcelang.rawdata import dataset_name, manifest_status
 from forcelang.preprocess import impulse_to_force, predicted_force
 from forcelang.splits import HELD_OUT
 
@@ -107,16 +108,20 @@ def row_zscores(values: pd.DataFrame) -> pd.DataFrame:
 
 
 # ---------------------------------------------------------------- figures
-def heatmap(values: pd.DataFrame, path: Path, *, title: str, ylabel: str = "") -> None:
-    """Annotated (3 decimals) heatmap of ``values`` coloured by :func:`row_zscores` on RdYlGn, +-2."""
+def heatmap(values: pd.DataFrame, path: Path, *, title: str, ylabel: str = "",
+            annotations: np.ndarray | None = None) -> None:
+    """Annotated (3 decimals, or the strings of ``annotations``) heatmap of ``values`` coloured by
+    :func:`row_zscores` on RdYlGn, +-2."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import seaborn as sns
 
-    fig, ax = plt.subplots(figsize=(1.5 + 1.3 * values.shape[1], 1.0 + 0.5 * values.shape[0]))
-    sns.heatmap(row_zscores(values), annot=values.to_numpy(), fmt=".3f", cmap="RdYlGn", vmin=-2, vmax=2,
+    tall = 1.0 if annotations is None else 1.6
+    fig, ax = plt.subplots(figsize=(1.5 + 1.3 * values.shape[1], 1.0 + 0.5 * tall * values.shape[0]))
+    annot, fmt = (values.to_numpy(), ".3f") if annotations is None else (annotations, "")
+    sns.heatmap(row_zscores(values), annot=annot, fmt=fmt, cmap="RdYlGn", vmin=-2, vmax=2,
                 linewidths=0.5, cbar_kws={"label": "row z-score (FPAcc flipped)"}, ax=ax)
     ax.set_title(title)
     ax.set_ylabel(ylabel)
@@ -126,6 +131,15 @@ def heatmap(values: pd.DataFrame, path: Path, *, title: str, ylabel: str = "") -
     with io.atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
     plt.close(fig)
+
+
+def paper_heatmap(ours: pd.DataFrame, published: pd.DataFrame, path: Path, *, title: str) -> None:
+    """The paper's heatmap of this run (colour: this run's row z-scores), each cell annotated with this run's mean
+    over the paper's published value (``-`` where the paper has none)."""
+    paper = published.reindex(index=ours.index, columns=ours.columns)
+    text = np.array([[f"{o:.3f}\n({'-' if pd.isna(p) else f'{p:.3f}'})" for o, p in zip(row_o, row_p)]
+                     for row_o, row_p in zip(ours.to_numpy(), paper.to_numpy())])
+    heatmap(ours, path, title=f"{title}: this run (paper)", annotations=text)
 
 
 def setting_table(results: pd.DataFrame, setting: str, models: Sequence[str]) -> pd.DataFrame:
@@ -232,12 +246,14 @@ def fit_precisions(eval_dir: str | os.PathLike, field: str = "precision") -> lis
 
 
 def configuration(params: Mapping[str, Any], encoders: Mapping[str, str],
-                  precisions: Sequence[str] = (), devices: Sequence[str] = ()) -> list[str]:
-    """The report's statement of what produced it: data, encoders, and every departure from the authors' code."""
+                  precisions: Sequence[str] = (), devices: Sequence[str] = (), data: str = "") -> list[str]:
+    """The report's statement of what produced it: data (by name: ``data``, e.g. what :func:`describe_data` says),
+    encoders, and every departure from the authors' code."""
     ran = f" (the fits ran in {', '.join(precisions)})" if precisions else ""
     ran_on = f" (the fits ran on {', '.join(devices)})" if devices else ""
+    data = data or f"`{dataset_name(params['data']['raw_dir'])}`"
     lines = ["## Configuration", "",
-             f"- data: `{params['data']['raw_dir']}`, procedures {', '.join(params['data']['procedures'])}",
+             f"- data: {data}, procedures {', '.join(params['data']['procedures'])}",
              f"- phrase encoder of the *_S models (`embed.sbert_model`): {encoders['phrase']}",
              f"- metric encoder of ModSim / DirSim (`metrics.sbert_model`): {encoders['metric']}",
              f"- training precision (`train.precision`): {params['train']['precision']}{ran}",
@@ -251,16 +267,56 @@ def configuration(params: Mapping[str, Any], encoders: Mapping[str, str],
     return lines + [""]
 
 
+def describe_data(raw_dir: str | os.PathLike, index: pd.DataFrame) -> str:
+    """The data a run used, by name and with no machine path: ``data/raw`` (8 participants, 336 profiles; 16 files
+    match SHA256SUMS)."""
+    return (f"`{dataset_name(raw_dir)}` ({index['participant'].nunique()} participants, {len(index)} profiles; "
+            f"{manifest_status(raw_dir)})")
+
+
+def quick_notice(params: Mapping[str, Any]) -> list[str]:
+    """The report's first line when the run's protocol is smaller than the paper's (:func:`paper.protocol_departures`)."""
+    smaller = paper.protocol_departures(params)
+    if not smaller:
+        return []
+    return [f"> **A quick run, not the paper's protocol**: {', '.join(smaller)}. `make repro` runs the paper's.", ""]
+
+
+def against_paper(summary: Mapping[str, Any], published: pd.DataFrame,
+                  figures: Mapping[str, str], source: str) -> list[str]:
+    """The "Against the paper" section: per setting, every published cell beside this run's, then the claims."""
+    cells = paper.against_published(summary, published)
+    if cells.empty:
+        return []
+    lines = ["## Against the paper", "",
+             f"The values of the paper's three heatmaps (`{source}`: the authors' code on their 10 participants) "
+             "beside this run's mean and 95% interval. A published value **outside** the interval is one this run "
+             "does not reproduce within its own spread over splits.", ""]
+    for setting in summary:
+        table = paper.published_table(cells, setting)
+        if table:
+            lines += [f"### {setting}", "", *table]
+            if setting in figures:
+                lines += [f"![{Path(figures[setting]).stem}]({figures[setting]})", ""]
+    claims = paper.claims_table(summary)
+    if claims:
+        lines += ["### The paper's claims", "",
+                  "Each ordering the paper's results section states, checked against this run's intervals. *Clear*: "
+                  "the two intervals do not overlap.", "", *claims]
+    return lines
+
+
 def readme(summary: Mapping[str, Any], lead: pd.DataFrame, figures: Mapping[str, list[str]],
            n_splits: Mapping[str, int], *, config: Sequence[str] = (),
-           cycles: pd.DataFrame | None = None) -> str:
+           cycles: pd.DataFrame | None = None, notice: Sequence[str] = (),
+           against: Sequence[str] = ()) -> str:
     lines = [
-        "# Results", "", *config,
+        "# Results", "", *notice, *config,
         "Generated by the `report` stage (`dvc repro`); do not edit. Each cell: mean over splits of the split's "
         "test-trial mean, with its Student-t 95% interval over splits (seeds for in_distribution, held-out words for "
         "ood_*, participants for loso). Impulses in N·s; FPAcc lower is better, the rest higher. **Bold**: best "
         "model of the row. *clear*: the best's mean is outside the runner-up's interval and the runner-up's mean "
-        "outside the best's.", "",
+        "outside the best's.", "", *against,
     ]
     for setting, by_model in summary.items():
         models = list(by_model)
@@ -300,11 +356,13 @@ def write_report(
     params: Mapping[str, Any] | None = None,
     encoders: Mapping[str, str] | None = None,
     roundtrip_path: str | os.PathLike | None = None,
+    published_path: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Write every report output (module docstring) into ``out_dir``; return the metrics.json content.
 
     ``params`` and ``encoders`` (``{"phrase": ..., "metric": ...}``, the model ids the embed stages recorded) give the
-    configuration section; ``roundtrip_path`` the round-trip table."""
+    configuration section; ``roundtrip_path`` the round-trip table; ``published_path`` the paper's values
+    (:mod:`forcelang.paper`), drawn beside this run's."""
     eval_dir, out = Path(eval_dir), Path(out_dir)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -314,12 +372,20 @@ def write_report(
     profiles = io.load_npz(profiles_path)
     index = pd.read_parquet(index_path)
 
+    published = paper.load_published(published_path) if published_path is not None else None
     expected: set[str] = set()
     figures: dict[str, list[str]] = {}
+    paper_figures: dict[str, str] = {}
     example_tables = []
     for setting in settings:
         names = [f"{setting}.png"]
-        heatmap(setting_table(results, setting, models), fig_dir / names[0], title=setting)
+        ours = setting_table(results, setting, models)
+        heatmap(ours, fig_dir / names[0], title=setting)
+        if published is not None and not (grid := paper.published_grid(published, setting)).empty:
+            name = f"{setting}_vs_paper.png"
+            paper_heatmap(ours, grid, fig_dir / name, title=setting)
+            paper_figures[setting] = f"figures/{name}"
+            expected.add(name)
         if setting in HELD_OUT:  # one word (participant) per split: one row per split, a figure per metric
             for metric in METRICS:
                 names.append(f"{setting}_{metric}.png")
@@ -339,7 +405,12 @@ def write_report(
     io.write_json(out / "metrics.json", summary)
     io.write_csv(out / "examples.csv", pd.concat(example_tables, ignore_index=True))
     config = [] if params is None or encoders is None else configuration(
-        params, encoders, fit_precisions(eval_dir), fit_precisions(eval_dir, "device"))
+        params, encoders, fit_precisions(eval_dir), fit_precisions(eval_dir, "device"),
+        data=describe_data(params["data"]["raw_dir"], index))
     cycles = pd.read_csv(roundtrip_path) if roundtrip_path is not None else None
-    io.write_text(out / "README.md", readme(summary, lead, figures, n_splits, config=config, cycles=cycles))
+    against = [] if published is None else against_paper(summary, published, paper_figures,
+                                                            dataset_name(published_path))
+    io.write_text(out / "README.md", readme(summary, lead, figures, n_splits, config=config, cycles=cycles,
+                                            notice=quick_notice(params) if params is not None else [],
+                                            against=against))
     return summary

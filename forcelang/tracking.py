@@ -272,12 +272,13 @@ def _alive(pid: int) -> bool:
 
 
 def raw_dataset(raw_dir: Path, fingerprint: Mapping[str, Any]) -> Any:
-    """The raw data as an MLflow dataset (the UI's Dataset column): named after the folder and its participant
-    count, the folder as source, the data fingerprint as digest, and the participants' ``trials.csv`` rows (with a
+    """The raw data as an MLflow dataset (the UI's Dataset column): named by its path in the project and its
+    participant count, that path as source (no machine path), the data fingerprint as digest, and the participants' ``trials.csv`` rows (with a
     ``participant`` column) as its schema and profile. None when a trials.csv does not read (ingest reports it)."""
     import pandas as pd
     from mlflow.data.pandas_dataset import from_pandas
 
+    from forcelang.rawdata.manifest import dataset_name
     from forcelang.rawdata.validation import TRIALS
 
     participants = list(fingerprint["participants"])
@@ -289,8 +290,9 @@ def raw_dataset(raw_dir: Path, fingerprint: Mapping[str, Any]) -> Any:
     table = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame({"participant": []})
     with warnings.catch_warnings():  # MLflow registers its local-file source twice and warns that a path fits both
         warnings.filterwarnings("ignore", message="The specified dataset source can be interpreted in multiple ways")
-        return from_pandas(table, source=str(raw_dir.resolve()), digest=str(fingerprint["sha256"])[:DIGEST_CHARS],
-                           name=f"{raw_dir.name} ({len(participants)} participants)")
+        name = dataset_name(raw_dir)
+        return from_pandas(table, source=name, digest=str(fingerprint["sha256"])[:DIGEST_CHARS],
+                           name=f"{name} ({len(participants)} participants)")
 
 
 def _log_dataset(mlflow: Any, raw_dir: Path, fingerprint: Mapping[str, Any], context: str) -> None:

@@ -1,5 +1,5 @@
-"""Stage ``report``: ``paths.eval`` + ``paths.roundtrip`` -> ``paths.report``: metrics.json, results.parquet,
-figures/, examples.csv, README.md."""
+"""Stage ``report``: ``paths.eval`` + ``paths.roundtrip`` + ``paths.published`` -> ``paths.report``: metrics.json,
+results.parquet, figures/, examples.csv, README.md (with the paper's published values beside this run's)."""
 
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ def main() -> None:
             params=params,
             encoders=encoders,
             roundtrip_path=paths["roundtrip"],
+            published_path=paths["published"],
         )
         run.log_metrics({f"{setting}.{model}.{metric}": stats["mean"]
                          for setting, by_model in summary.items()

@@ -92,3 +92,31 @@ def test_leaders_and_zscores():
     z = row_zscores(pd.DataFrame({"A": [1.0, 1.0, 5.0], "B": [3.0, 1.0, 5.0]}, index=["FPAcc", "FDAcc", "ModSim"]))
     assert z.loc["FPAcc"].tolist() == [1.0, -1.0] and z.loc["FDAcc"].tolist() == [0.0, 0.0]
 
+
+
+def test_the_papers_values_stand_beside_this_runs_with_a_figure_per_published_setting(reports, tmp_path):
+    """With ``published_path``: an "Against the paper" section with every published cell of a setting this run has,
+    its inside / outside mark, a ``<setting>_vs_paper.png`` per published setting (none for loso, which the paper
+    does not publish), the claims; with quick params, the first line says it is a quick run."""
+    from conftest import REPO, repo_params
+
+    params = repo_params(epochs=8)
+    params["data"]["raw_dir"] = str(REPO / "data" / "raw")
+    write_report(eval_dir=tmp_path / "eval", index_path=tmp_path / "index.parquet",
+                 profiles_path=tmp_path / "profiles.npz", out_dir=reports, settings=list(SETTINGS),
+                 models=MODELS, params=params, encoders={"phrase": "P", "metric": "M"},
+                 published_path=REPO / params["paths"]["published"])
+    figs = {p.name for p in (reports / "figures").iterdir()}
+    assert {"in_distribution_vs_paper.png", "ood_modifier_vs_paper.png"} <= figs
+    assert "loso_vs_paper.png" not in figs and "ood_direction_vs_paper.png" not in figs
+    readme = (reports / "README.md").read_text()
+    lines = readme.splitlines()
+    assert lines[2].startswith("> **A quick run, not the paper's protocol**") and "8 epochs" in lines[2]
+    assert "## Against the paper" in readme and "### The paper's claims" in readme
+    assert "](figures/in_distribution_vs_paper.png)" in readme
+    assert "| SVM_KNN | FPAcc | 11.714 |" in readme  # the paper's value, beside this run's
+    assert sum(line.startswith("| ") and line.count("|") == 6 and ("inside" in line or "outside" in line)
+               for line in lines) == 50  # 25 cells of each of the two published settings this run has
+    # the data by name: its path in the project, its size and the manifest's verdict; no machine path
+    assert "- data: `data/raw` (2 participants, 6 profiles; 16 files match SHA256SUMS)" in readme
+    assert str(REPO) not in readme

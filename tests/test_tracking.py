@@ -448,9 +448,9 @@ def test_dvc_repro_logs_one_parent_per_configuration_with_a_run_per_executed_sta
 
 
 def test_the_pipeline_and_the_train_and_evaluate_runs_log_the_raw_data_as_their_dataset(local_store, tmp_path):
-    """The UI's Dataset column: name, digest (the data fingerprint), source (the raw folder) and the trials'
-    schema, on the pipeline run (context pipeline) and on the stages that fit (training, evaluation); another raw
-    folder is another dataset."""
+    """The UI's Dataset column: name, digest (the data fingerprint), source (the raw folder as the project names it,
+    no machine path) and the trials' schema, on the pipeline run (context pipeline) and on the stages that fit
+    (training, evaluation); another raw folder is another dataset."""
     params = yaml.safe_load(Path("params.yaml").read_text())
     for stage, context in (("ingest", None), ("train@M", "training"), ("evaluate@S-M", "evaluation")):
         with stage_run(stage, params, keys=["MODEL"], dataset=context) as run:
@@ -469,16 +469,17 @@ def test_the_pipeline_and_the_train_and_evaluate_runs_log_the_raw_data_as_their_
         return [(d.dataset.name, d.dataset.digest, d.dataset.source, {t.key: t.value for t in d.tags}.get(
             "mlflow.data.context", "")) for d in found]
 
-    source = json.dumps({"uri": str((tmp_path / "data" / "raw").resolve())})
-    assert inputs(first) == [("raw (2 participants)", fingerprint[:16], source, "pipeline")]
+    source = json.dumps({"uri": "data/raw"})
+    assert inputs(first) == [("data/raw (2 participants)", fingerprint[:16], source, "pipeline")]
+    assert str(tmp_path) not in json.dumps(inputs(first))
     by_name = {r.info.run_name: r for r in runs if r.data.tags.get("mlflow.parentRunId") == first.info.run_id}
     assert inputs(by_name["ingest"]) == []
-    assert inputs(by_name["train@M"]) == [("raw (2 participants)", fingerprint[:16], source, "training")]
+    assert inputs(by_name["train@M"]) == [("data/raw (2 participants)", fingerprint[:16], source, "training")]
     assert inputs(by_name["evaluate@S-M"])[0][3] == "evaluation"
     schema = json.loads(client.get_run(first.info.run_id).inputs.dataset_inputs[0].dataset.schema)
     assert [c["name"] for c in schema["mlflow_colspec"]] == ["trial", "phrase", "participant"]
     [(name, digest, _, _)] = inputs(second)
-    assert name == "raw (3 participants)" and digest == second.data.tags["data.fingerprint"][:16] != fingerprint[:16]
+    assert name == "data/raw (3 participants)" and digest == second.data.tags["data.fingerprint"][:16] != fingerprint[:16]
 
 
 def test_log_translator_logs_nothing_when_mlflow_models_log_is_off_and_checks_its_section(local_store, tmp_path):
