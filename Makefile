@@ -58,7 +58,7 @@ repro-improvements: install
 	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
 	$(BIN)/dvc exp run -n improvements $$($(BIN)/forcelang exp-args params/improvements.yaml)
 
-# The README's Performance figures (bench_grid needs a run's data/processed: `dvc repro embed embed_words` first).
+# The figures of docs/performance.md (bench_grid needs a run's data/processed: `dvc repro embed embed_words` first).
 bench: install
 	$(BIN)/python -m bench.bench_train --epochs 128 --precision fp32 --random-draws lanes16
 	$(BIN)/python -m bench.bench_grid --seeds 2
@@ -68,11 +68,11 @@ bench: install
 mlflow-ui: install
 	$(BIN)/python -m forcelang.tracking_ui --port $(PORT)
 
-# The README's pictures of the UI (docs/ui/*.png), taken by the browser test on a tiny project of its own.
+# The pictures of the UI in docs/mlflow.md (docs/ui/*.png), taken by the browser test on a tiny project of its own.
 ui-screenshots: install browser
 	FORCELANG_UI_SCREENSHOTS=docs/ui $(BIN)/python -m pytest tests/test_mlflow_ui_browser.py -q -rs
 
-# A registered translator over HTTP (README: Serving a translator): POST /invocations on SERVE_PORT.
+# A registered translator over HTTP (docs/serving.md): POST /invocations on SERVE_PORT.
 MODEL      ?= DAE_S
 MODEL_URI  ?= models:/forcelang-$(MODEL)/latest
 SERVE_PORT ?= 5001

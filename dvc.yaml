@@ -270,6 +270,7 @@ stages:
       - forcelang/report.py
       - forcelang/paper.py
       - forcelang/rawdata
+      - forcelang/schemas.py
       - forcelang/roundtrip.py
       - forcelang/faithful.py
       - forcelang/metrics.py

@@ -106,24 +106,24 @@ train:
   threads: 1                     # torch threads per training process
   precision: fp32                # fp32 (faithful) | bf16 (matmuls in bfloat16 autocast, fp32 master weights) | auto (bf16
                                  # where the CPU has AMX or AVX512-BF16, else fp32). fp32 stays the default until a
-                                 # full-protocol fp32/bf16 side by side on the digitized data is in (README: Performance)
+                                 # full-protocol fp32/bf16 side by side on the digitized data is in (docs/performance.md)
   random_draws: torch            # torch: nn.Dropout's bernoulli_ and uniform_ noise (authors' code) | lanes16:
                                  # dropout masks and noise factors from 16-bit lanes of 64-bit draws (p rounded to
-                                 # 1/65536): same method, other draws, faster fits (README: Performance)
+                                 # 1/65536): same method, other draws, faster fits (docs/performance.md)
   device: auto                   # auto: cuda where torch sees a CUDA device, else cpu | cpu | cuda (fails without one).
                                  # Nets start from the CPU's init on every device; on cuda noise and dropout come from
                                  # the GPU's generator (other draws than the CPU's), and auto precision means bf16 there
   batched: auto                  # evaluation stages: fit a model's missing splits together as one stacked model, each
                                  # split as its own fit would end (same init and draws; float rounding apart) | auto: on
-                                 # for cuda, off for cpu (no faster per split on a CPU) | true | false (README: Performance)
+                                 # for cuda, off for cpu (no faster per split on a CPU) | true | false (docs/performance.md)
 
 # ---- experiments (docs/method.md §7) ----
 eval:
-  settings: [in_distribution, ood_modifier, ood_direction]   # which experiments run (loso: see README)
+  settings: [in_distribution, ood_modifier, ood_direction]   # which experiments run (loso: docs/method.md §7)
   seed: 0                        # seeds the split generator
   workers: auto                  # parallel split workers per evaluation stage (auto = CPU cores); not a result param
   backend: loky                  # where the splits run: loky (worker processes on this machine) | dask (a Dask cluster,
-                                 # eval.dask; README: Running the grid on a cluster); not a result param
+                                 # eval.dask; docs/cluster.md); not a result param
   dask:                          # eval.backend: dask; not result params
     scheduler: ""                # tcp://HOST:PORT of a running `dask scheduler` | "": a LocalCluster of eval.workers
                                  # processes on 127.0.0.1, started and stopped by each evaluation stage
@@ -152,7 +152,7 @@ tracking:                        # store: MLFLOW_TRACKING_URI, else sqlite <repo
   experiment: forcelang          # MLflow experiment holding one parent run per dvc repro / dvc exp run
   on_error: warn                 # warn | fail when the tracking store is unreachable (outputs are written either way)
 
-mlflow_models:                   # the train@MODEL translators in MLflow (with tracking.enabled; README: Serving a translator)
+mlflow_models:                   # the train@MODEL translators in MLflow (with tracking.enabled; docs/serving.md)
   log: true                      # log each trained translator as an MLflow pyfunc model on its train@MODEL run
   register: true                 # and register it as forcelang-<MODEL>: a new version when the model or its settings changed
   encoder: reference             # reference: the model names embed.sbert_model, resolved where it is loaded | bundle: the

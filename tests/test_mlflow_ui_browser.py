@@ -1,12 +1,12 @@
 """The MLflow UI of ``make mlflow-ui`` in a headless Chromium, on what two real pipeline runs logged.
 
 A tiny project (two simulated participants, one model, one setting, 2 seeds, 3 epochs) is reproduced with tracking
-on, ``dvc repro`` and then ``dvc exp run -n latent-32 -S DAE_B.latent_dim=32`` as the README's "Comparing runs"
+on, ``dvc repro`` and then ``dvc exp run -n latent-32 -S DAE_B.latent_dim=32`` as docs/mlflow.md's "Comparing runs"
 does, so the store holds two pipeline runs with their stage runs. The UI is started as ``make mlflow-ui`` starts it,
 and the browser checks what a user looks at: the experiment's run list with a pipeline run expanded into its stage
 runs, the model the train stage logged, and the compare view of the two pipeline runs with the one param that
 differs. Each view is saved as a PNG: into a temporary folder, or where ``FORCELANG_UI_SCREENSHOTS`` says
-(``FORCELANG_UI_SCREENSHOTS=docs/ui``, relative to the repository, regenerates the README's pictures).
+(``FORCELANG_UI_SCREENSHOTS=docs/ui``, relative to the repository, regenerates the pictures of docs/mlflow.md).
 
 The browser is Debian's ``chromium`` (``make browser``), driven by Playwright (the ``dev`` extra); without either
 every test here is skipped and says which is missing. The selectors are MLflow 3's own (roles, labels, the
