@@ -241,11 +241,18 @@ stages:
       - forcelang/io.py
       - forcelang/sbert.py
       - forcelang/roundtrip.py
+      - forcelang/mapping.py
+      - forcelang/commands.py
+      - forcelang/lexicon.py
       - forcelang/models
       - forcelang/phrases.py
       - forcelang/vocab.py
     params:
       - models
+      - translate.method
+      - translate.sigma
+      - translate.direction_join
+      - embed.sbert_model
     outs:
       - ${paths.roundtrip}:
           cache: false

@@ -139,8 +139,10 @@ eval:
     participants: all
 
 translate:
-  sigma: 0.45                    # open-vocabulary threshold on SBERT cosine (docs/method.md §4): commands score >= 0.49, chatter <= 0.38 (MiniLM); >= 0.52, <= 0.20 (mpnet)
-  direction_join: and            # open-vocabulary candidates "Move slightly down and forward." (authors' arbitrary_sentence_warpper) | space
+  method: compose                # text -> MVV phrase: compose (direction and modifier words read apart, contradictions
+                                 # refused; docs/translation.md) | nearest_phrase (the paper's nearest MVV sentence)
+  sigma: 0.45                    # nearest_phrase: open-vocabulary threshold on SBERT cosine (docs/method.md §4): commands score >= 0.49, chatter <= 0.38 (MiniLM); >= 0.52, <= 0.20 (mpnet)
+  direction_join: and            # nearest_phrase: candidates "Move slightly down and forward." (authors' arbitrary_sentence_warpper) | space
   differentiator: savgol         # force = d(impulse)/dt of a predicted impulse: savgol (Savitzky-Golay derivative, no end
                                  # spike) | difference (first difference, then a moving average over `smooth` steps)
   savgol_window: 33              # savgol: steps per local polynomial fit (odd; 33 steps = 0.5 s)

@@ -39,6 +39,7 @@ USER_ERRORS = (
     ("builtins", "PermissionError"),
     ("forcelang.io", "InputError"),  # params.yaml, a model folder's config.json, norm_stats.csv
     ("forcelang.sbert_fetch", "FetchError"),
+    ("forcelang.commands", "CommandRefused"),  # a command translate does not obey: contradictory, no direction
     (__name__, "UserError"),
 )
 
@@ -186,15 +187,23 @@ def translate(
     out: Path = typer.Option(Path("translations"), "--out", help="Folder for <slug>.csv and <slug>.png per text."),
     models_dir: Optional[Path] = typer.Option(None, "--models-dir", help=MODELS_DIR_HELP),
 ) -> None:
-    """Map each text to its MVV phrase (SBERT, threshold translate.sigma) and to a force profile in newtons."""
-    from forcelang.translate import slug, write_profile
+    """Map each text to its MVV phrase (translate.method) and to a force profile in newtons; a command refused
+    (contradictory directions, a movement with no direction, a negation) says why instead (exit 1)."""
+    from forcelang.translate import CommandRefused, slug, write_profile
 
     fl = load_language(model, models_dir)
     taken: set[str] = set()
-    for result in fl.translate_many(texts):
+    refused = False
+    for result in fl.translate_each(texts):  # a refused text does not stop the others
+        if isinstance(result, CommandRefused):
+            typer.echo(user_error_lines(result)[0], err=True)
+            refused = True
+            continue
         csv_path, png_path = write_profile(result, out, slug(result.text, taken=taken))
-        typer.echo(f"{result.text!r} -> {result.phrase_text} {result.phrase!r} (similarity {result.similarity:.3f}): "
-                   f"{csv_path}, {png_path}")
+        typer.echo(f"{result.text!r} -> {result.phrase_text} {result.phrase!r} ({result.method}, confidence "
+                   f"{result.confidence:.3f}): {csv_path}, {png_path}")
+    if refused:
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -13,15 +13,17 @@ Where it sits: at the end of ``train_{b,s}@MODEL -> models/<MODEL>/``, beside :c
 
 ``predict`` takes a DataFrame of one of two kinds (the signature declares both, every column optional):
 
-- a ``text`` column: phrase -> force. One row per text: ``text``, the mapped MVV ``phrase`` (its sentence, empty
-  below ``translate.sigma``), ``modifier``, ``direction``, ``similarity``, ``t`` (steps,) s and ``force``
-  (steps x 3: fx, fy, fz in N);
+- a ``text`` column: phrase -> force, mapped as the recorded ``translate.method`` says (:mod:`forcelang.mapping`).
+  One row per text: ``text``, the mapped MVV ``phrase`` (its sentence, empty for text that is not a command),
+  ``modifier``, ``direction``, ``confidence`` in [0, 1], ``method``, ``t`` (steps,) s and ``force`` (steps x 3: fx,
+  fy, fz in N);
 - ``t, fx, fy, fz`` samples (s, N), optionally with a ``recording`` column naming which recording each sample belongs
   to (one recording without it): force -> phrase. One row per recording, in order of first appearance:
   ``recording``, ``phrase``, ``modifier``, ``direction``. Each recording is scaled by its own statistic, as
   ``forcelang describe`` scales one ``t,fx,fy,fz`` file.
 
-Anything else (both kinds, neither, a recording too short or without force) is an ``MlflowException`` with
+Anything else (both kinds, neither, a text the mapping refuses, a recording too short or without force) is an
+``MlflowException`` with
 ``INVALID_PARAMETER_VALUE``, which ``mlflow models serve`` answers with HTTP 400 and the message.
 
 The encoder for ``text`` input: by default (``reference``) the model records ``embed.sbert_model`` and resolves it
@@ -121,13 +123,19 @@ def predict(language: "ForceLanguage", frame: pd.DataFrame) -> pd.DataFrame:
 def _translate(language: "ForceLanguage", texts: pd.Series) -> pd.DataFrame:
     if texts.isna().any():
         raise _invalid(f"{TEXT_COLUMN!r}: row(s) {np.flatnonzero(texts.isna().to_numpy()).tolist()} hold no text")
-    results = language.translate_many([str(t) for t in texts])
+    from forcelang.commands import CommandRefused
+
+    results = language.translate_each([str(t) for t in texts])
+    refused = [f"text {i} {r}" for i, r in enumerate(results) if isinstance(r, CommandRefused)]
+    if refused:
+        raise _invalid("; ".join(refused))
     return pd.DataFrame({
         TEXT_COLUMN: [r.text for r in results],
         "phrase": [r.phrase_text for r in results],
         "modifier": [r.phrase[0] for r in results],
         "direction": [r.phrase[1] for r in results],
-        "similarity": [float(r.similarity) for r in results],
+        "confidence": [float(r.confidence) for r in results],
+        "method": [r.method for r in results],
         "t": [r.t.tolist() for r in results],
         "force": [r.force.tolist() for r in results],
     })
@@ -173,7 +181,7 @@ def signature() -> Any:
     outputs = Schema([ColSpec("string", TEXT_COLUMN, required=False),
                       ColSpec(AnyType(), RECORDING_COLUMN, required=False),
                       ColSpec("string", "phrase"), ColSpec("string", "modifier"), ColSpec("string", "direction"),
-                      ColSpec("double", "similarity", required=False),
+                      ColSpec("double", "confidence", required=False), ColSpec("string", "method", required=False),
                       ColSpec(Array("double"), "t", required=False),
                       ColSpec(Array(Array("double")), "force", required=False)])
     return ModelSignature(inputs=inputs, outputs=outputs)
@@ -219,6 +227,7 @@ def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params
     import tempfile
 
     from forcelang import sbert
+    from forcelang.mapping import method_of
 
     if encoder not in ENCODERS:
         raise ValueError(f"params.yaml mlflow_models.encoder must be one of {ENCODERS}, got {encoder!r}")
@@ -236,7 +245,8 @@ def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params
             raise RuntimeError(f"log_translator: run {run_id} must be the active run")
         info = _log_model(mlflow, name=model, python_model=str(CODE_FILE), artifacts=artifacts,
                           signature=signature(), input_example=input_example(), pip_requirements=requirements(),
-                          metadata={"forcelang_model": model, "digest": digest})
+                          metadata={"forcelang_model": model, "digest": digest,
+                                    "translate_method": method_of(params["translate"])})
     if not register:
         return {"model_uri": info.model_uri, "version": None}
     name = registered_name(model)

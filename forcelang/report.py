@@ -241,7 +241,9 @@ def configuration(params: Mapping[str, Any], encoders: Mapping[str, str],
              f"- phrase encoder of the *_S models (`embed.sbert_model`): {encoders['phrase']}",
              f"- metric encoder of ModSim / DirSim (`metrics.sbert_model`): {encoders['metric']}",
              f"- training precision (`train.precision`): {params['train']['precision']}{ran}",
-             f"- training device (`train.device`): {params['train']['device']}{ran_on}"]
+             f"- training device (`train.device`): {params['train']['device']}{ran_on}",
+             f"- text -> phrase of `forcelang translate`, the served models and the round trip (`translate.method`): "
+             f"{params['translate']['method']} (no figure of the paper depends on it; the paper's is nearest_phrase)"]
     departures = faithful.deviations(params)
     if not departures:
         lines.append("- every other param as the authors' released code (docs/method.md §9): this is the paper's configuration")

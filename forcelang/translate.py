@@ -1,8 +1,11 @@
 """The Python API behind ``forcelang translate`` and ``forcelang describe``: trained translators used on new input.
 
 Where it sits: at the end of the data flow, ``train_{b,s}@MODEL -> models/<MODEL>/ -> ForceLanguage``.
-``translate`` maps an open-vocabulary text to its MVV phrase (docs/method.md §4: SBERT similarity above ``translate.sigma``,
-else the empty phrase) and the phrase to a force profile in newtons (the model's steps, 256 by default);
+``translate`` maps an open-vocabulary text to its MVV phrase as ``translate.method`` says (:mod:`forcelang.mapping`:
+``compose`` reads the command word by word and refuses what it cannot read safely, raising
+:class:`CommandRefused`; ``nearest_phrase`` is docs/method.md §4, SBERT similarity above ``translate.sigma``), text
+that is not a command to the empty phrase, and the phrase to a force profile in newtons (the model's steps, 256 by
+default), with the mapping's confidence;
 ``describe`` reads a force recording, preprocesses it exactly as the pipeline does (``preprocess.*``) and returns
 the model's phrase.
 
@@ -25,6 +28,7 @@ Example::
 
     fl = ForceLanguage.load("models", "DAE_S")
     result = fl.translate("move to the right and up")   # result.phrase == ("", "right-up"); result.force (256, 3) N
+    fl.translate("left and right")   # CommandRefused: 'left and right': refused (confidence 1.000): contradicts ...
     for d in ForceLanguage.load("models", "DAE_B").describe_csv("push.csv"):
         print(d)                                                 # push.csv: Move right and up. ('', 'right-up')
 """
@@ -41,9 +45,10 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from forcelang import io, sbert
+from forcelang import io, mapping, sbert
+from forcelang.commands import CommandRefused, Reading
 from forcelang.models import Translator, load_model
-from forcelang.phrases import PhraseTable, open_vocabulary
+from forcelang.phrases import PhraseTable
 from forcelang.preprocess import (median_scale, participant_scales, predicted_force, preprocess_recording,
                                   resample_trial)
 from forcelang.rawdata import Problem, RawDataError, read_forces
@@ -61,11 +66,13 @@ _AXES = SAMPLE_COLUMNS[1:]  # fx, fy, fz
 
 @dataclass(frozen=True)
 class TranslationResult:
-    """One text translated: its MVV phrase, the SBERT similarity to the best MVV phrase, and the force profile."""
+    """One text translated: its MVV phrase, the mapping's confidence in [0, 1] (:mod:`forcelang.mapping`), the
+    ``translate.method`` that mapped it, and the force profile."""
 
     text: str
     phrase: Phrase
-    similarity: float
+    confidence: float
+    method: str
     t: np.ndarray  # (steps,) s
     force: np.ndarray  # (steps, 3) N: fx, fy, fz
     impulse: np.ndarray  # (steps, 3) N·s: Jx, Jy, Jz
@@ -183,14 +190,21 @@ class ForceLanguage:
                               stacklevel=2)
         return self._encoder
 
-    def map_texts(self, texts: Sequence[str]) -> list[tuple[Phrase, float]]:
-        """docs/method.md §4 open-vocabulary mapping of each text: ``(MVV phrase or empty, best similarity)``."""
-        sigma = float(self.params["translate"]["sigma"])
-        return open_vocabulary(list(texts), encoder=self.encoder(), table=self.phrase_table(), sigma=sigma)
+    @property
+    def method(self) -> str:
+        """How text maps to a phrase (``translate.method``)."""
+        return mapping.method_of(self.params["translate"])
+
+    def map_texts(self, texts: Sequence[str]) -> list[Reading]:
+        """The ``translate.method`` reading of each text: its phrase (empty for text that is not a command), its
+        confidence, and why it is refused (None when it is not)."""
+        return mapping.map_texts(list(texts), self.params["translate"], encoder=self.encoder, table=self.phrase_table)
 
     def phrase_to_force(self, phrases: Sequence[Phrase]) -> tuple[np.ndarray, np.ndarray]:
         """Force (n, steps, 3) in N and impulse (n, steps, 3) in N·s of each phrase; zeros for the empty phrase."""
         phrases = [tuple(p) for p in phrases]
+        if not phrases:
+            return np.zeros((0, self.steps, 3)), np.zeros((0, self.steps, 3))
         impulse = np.zeros((len(phrases), 3 * self.steps))
         asked = [i for i, p in enumerate(phrases) if p != EMPTY]
         if asked:
@@ -199,13 +213,26 @@ class ForceLanguage:
         force = predicted_force(impulse, duration=self.duration, options=self.params["translate"])
         return force.transpose(0, 2, 1), impulse.reshape(len(phrases), 3, self.steps).transpose(0, 2, 1)
 
-    def translate_many(self, texts: Sequence[str]) -> list[TranslationResult]:
-        mapped = self.map_texts(texts)
-        force, impulse = self.phrase_to_force([p for p, _ in mapped])
+    def translate_each(self, texts: Sequence[str]) -> list[TranslationResult | CommandRefused]:
+        """Each text's translation, or the :class:`CommandRefused` that says why it has none."""
+        readings = self.map_texts(texts)
+        accepted = [i for i, r in enumerate(readings) if r.refusal is None]
+        force, impulse = self.phrase_to_force([readings[i].phrase for i in accepted])
         t = np.linspace(0.0, self.duration, self.steps)
-        return [TranslationResult(text=str(text), phrase=phrase, similarity=similarity, t=t, force=force[i],
-                                  impulse=impulse[i])
-                for i, (text, (phrase, similarity)) in enumerate(zip(texts, mapped))]
+        out: list[TranslationResult | CommandRefused] = [r.refused(str(text)) for text, r in zip(texts, readings)]
+        for k, i in enumerate(accepted):
+            out[i] = TranslationResult(text=str(texts[i]), phrase=readings[i].phrase,
+                                       confidence=float(readings[i].confidence), method=self.method, t=t,
+                                       force=force[k], impulse=impulse[k])
+        return out
+
+    def translate_many(self, texts: Sequence[str]) -> list[TranslationResult]:
+        """The translation of each text; raises the :class:`CommandRefused` of the first text refused."""
+        results = self.translate_each(texts)
+        for result in results:
+            if isinstance(result, CommandRefused):
+                raise result
+        return results  # type: ignore[return-value]
 
     def translate(self, text: str) -> TranslationResult:
         return self.translate_many([text])[0]

@@ -18,13 +18,14 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
 import pytest
 import yaml
 
-from forcelang import mlflow_model
+from forcelang import io, mlflow_model
 from forcelang.models import make_model, phrase_vectors
 from forcelang.translate import ForceLanguage
 from forcelang.vocab import phrase_label
@@ -59,7 +60,8 @@ def test_text_rows_get_the_phrase_similarity_and_force_curve(language):
     assert list(out["text"]) == [TEXT, "I like apples."]
     assert list(out["phrase"]) == [r.phrase_text for r in expected]
     assert list(zip(out["modifier"], out["direction"])) == [r.phrase for r in expected]
-    assert out["similarity"].tolist() == pytest.approx([r.similarity for r in expected])
+    assert out["confidence"].tolist() == pytest.approx([r.confidence for r in expected])
+    assert list(out["method"]) == ["compose", "compose"]
     force = np.asarray(out["force"][0])
     assert force.shape == (256, 3) and np.array_equal(force, expected[0].force)
     assert np.asarray(out["t"][0]).shape == (256,) and out["t"][0][-1] == 4.0
@@ -84,6 +86,9 @@ def test_recordings_are_described_one_row_each_in_order_of_appearance(language):
     (pd.DataFrame({"t": [0.0, 0.5, 1.0], "fx": [1.0, None, 1.0], "fy": [0.0] * 3, "fz": [0.0] * 3}),
      r"recording '0': row\(s\) \[1\] hold a missing or non-numeric sample"),
     (pd.DataFrame({"t": [0.0, 1.0], "fx": [0.0, 0.0], "fy": [0.0, 0.0], "fz": [0.0, 0.0]}), "recording '0': no force"),
+    (pd.DataFrame({"text": ["move left", "left and right", "push it"]}),
+     r"^text 1 'left and right': refused \(confidence 1.000\): contradicts itself: .*; text 2 'push it': refused "
+     r"\(confidence 1.000\): names a movement \('push'\) but no direction"),
 ])
 def test_a_request_it_cannot_answer_is_an_invalid_parameter(language, frame, message):
     from mlflow.exceptions import MlflowException
@@ -91,6 +96,25 @@ def test_a_request_it_cannot_answer_is_an_invalid_parameter(language, frame, mes
     with pytest.raises(MlflowException, match=message) as err:
         mlflow_model.predict(language, frame)
     assert err.value.error_code == "INVALID_PARAMETER_VALUE"  # mlflow models serve: HTTP 400
+
+
+def test_the_served_model_maps_text_with_the_recorded_method(language, tmp_path):
+    from forcelang.models import save_model
+
+    save_model(language.translator, tmp_path / "SVM_KNN")
+    for method in ("compose", "nearest_phrase", None):  # None: settings of a model logged without the key
+        params = mlflow_model.served_params(language.params)
+        params["translate"] = {k: v for k, v in params["translate"].items() if k != "method"}
+        if method:
+            params["translate"]["method"] = method
+        io.write_json(tmp_path / "forcelang.json", {"params": params, "reference_scale": 2.0})
+        model = mlflow_model.TranslatorModel()
+        model.load_context(SimpleNamespace(artifacts={"settings": str(tmp_path / "forcelang.json"),
+                                                      "translator": str(tmp_path / "SVM_KNN")}))
+        out = model.predict(None, pd.DataFrame({"text": ["push it sharply to the left"]}))
+        assert list(out["method"]) == [method or "nearest_phrase"]
+        if method == "compose":
+            assert (out["modifier"][0], out["direction"][0]) == ("sharply", "left")
 
 
 def test_the_model_digest_follows_the_files_and_the_settings(tmp_path):
@@ -166,6 +190,8 @@ def test_train_stages_log_and_register_their_translators(project):
         assert {"MLmodel", "mlflow_model_code.py", "artifacts/forcelang.json", f"artifacts/{model}/config.json",
                 f"artifacts/{model}/{weights}"} <= files
         assert not [f for f in files if f.endswith((".pkl", ".pickle", ".pyc"))], files  # a model from code
+        settings = json.loads((local / "artifacts" / "forcelang.json").read_text())
+        assert settings["params"]["translate"]["method"] == "compose"  # a served model maps text as this project
 
 
 @pytest.mark.slow
@@ -283,7 +309,7 @@ def test_mlflow_models_serve_answers_phrase_to_force_and_force_to_phrase(project
         assert status == 200, answer
         (row,) = answer["predictions"]
         expected = local.translate(TEXT)
-        assert row["phrase"] == expected.phrase_text and row["similarity"] == pytest.approx(expected.similarity)
+        assert row["phrase"] == expected.phrase_text and row["confidence"] == pytest.approx(expected.confidence)
         np.testing.assert_allclose(np.asarray(row["force"]), expected.force, rtol=0, atol=1e-9)
 
         push = ramp_recording(np.array([0.0, 3.0, 0.0]))

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from conftest import repo_params
 from forcelang import io, vocab
@@ -48,10 +49,30 @@ def test_cycle_table_counts_the_phrases_that_come_back():
     assert "| SVM_KNN | **1.00** |" in text and text.count("**") == 4
 
 
+def test_the_translators_get_what_translate_method_reads_in_each_phrase_text():
+    from forcelang.mapping import phrase_reader
+
+    impulse, phrases = study()
+    params, vectors = repo_params(epochs=2), BinaryVector.for_data("data_words", phrases)
+    models = {"SVM_KNN": make_model(params, "SVM_KNN", phrase_vectors=vectors).fit(impulse, phrases)}
+    distinct = sorted(set(phrases))
+    assert params["translate"]["method"] == "compose"
+    read = phrase_reader(params)
+    assert read(["Move slightly down and forward.", "Move left."]) == [("slightly", "down-forward"), ("", "left")]
+    pd.testing.assert_frame_equal(cycle_table(models, distinct, read=read), cycle_table(models, distinct))
+    texts = []
+    always_left = cycle_table(models, distinct, read=lambda t: texts.extend(t) or [("slightly", "left")] * len(t))
+    assert texts == [vocab.phrase_text(*p, "and") for p in distinct]
+    assert always_left.direction_back.iloc[0] == 1 / 6  # only the left phrases come back
+    with pytest.raises(ValueError, match="text mapping \\(compose\\) refuses 'left and right'"):
+        read(["Move left.", "left and right"])
+
+
 def test_report_states_the_configuration_and_the_round_trip():
     params = io.load_params(REPO / "params.yaml")
     encoders = {"phrase": "mpnet (test)", "metric": "mpnet (test)"}
     assert "this is the paper's configuration" in "\n".join(configuration(params, encoders))
+    assert "(`translate.method`): compose (no figure" in "\n".join(configuration(params, encoders))
     params["SVM_KNN"]["knn"] = "phrase_mean"
     lines = "\n".join(configuration(params, encoders))
     assert "`SVM_KNN.knn: phrase_mean` (code: nearest_trials)" in lines and "mpnet (test)" in lines

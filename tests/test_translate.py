@@ -71,7 +71,7 @@ def test_nonsense_text_gives_the_empty_phrase_and_zero_force(project, tmp_path):
     fl = ForceLanguage.load(project / "models", "DAE_S")
     result = fl.translate("I like apples.")
     assert result.phrase == ("", "") and result.phrase_text == "(empty phrase)"
-    assert result.similarity <= fl.params["translate"]["sigma"]
+    assert result.confidence == 1.0 and result.method == "compose"  # nothing in it names a direction
     assert result.force.shape == (256, 3) and result.impulse.shape == (256, 3)
     assert not result.force.any() and not result.impulse.any()
     assert result.t[0] == 0.0 and result.t[-1] == 4.0
@@ -85,7 +85,7 @@ def test_translate_cli_writes_a_profile_in_newtons_and_a_plot(project, tmp_path)
     result = CliRunner().invoke(app, ["translate", "move left", "I like apples.", "--models-dir",
                                       str(project / "models"), "--out", str(out)])
     assert result.exit_code == 0, result.output
-    assert "'move left' -> Move left. ('', 'left') (similarity 0." in result.output
+    assert "'move left' -> Move left. ('', 'left') (compose, confidence 1.000)" in result.output
     assert sorted(p.name for p in out.iterdir()) == ["i-like-apples.csv", "i-like-apples.png", "move-left.csv",
                                                      "move-left.png"]
     left = pd.read_csv(out / "move-left.csv")
@@ -248,3 +248,50 @@ def test_force_curve_is_the_configured_derivative_of_the_predicted_impulse(proje
     jump = np.abs(np.diff(result.force, axis=0)).mean()
     fl.params["translate"]["differentiator"] = "difference"
     assert jump < np.abs(np.diff(fl.translate("move left").force, axis=0)).mean()  # smoother than before
+
+
+def test_move_it_to_the_right_never_pushes_left(project):
+    fl = ForceLanguage.load(project / "models", "DAE_S")
+    assert fl.method == "compose"  # the shipped translate.method
+    result = fl.translate("move it to the right")
+    assert result.phrase == ("", "right") and result.confidence == 1.0
+    final = result.impulse[-1]  # J(T), N·s: the push as a whole
+    assert final[0] > 0 and abs(final[0]) > max(abs(final[1]), abs(final[2]))
+    left = fl.translate("move it to the left").impulse[-1]
+    assert left[0] < 0
+
+
+def test_a_refused_command_raises_and_becomes_no_force(project):
+    from forcelang.translate import CommandRefused
+
+    fl = ForceLanguage.load(project / "models", "DAE_S")
+    with pytest.raises(CommandRefused, match=r"^'left and right': refused \(confidence 1.000\): contradicts itself"):
+        fl.translate("left and right")
+    each = fl.translate_each(["push it", "go up and left"])
+    assert isinstance(each[0], CommandRefused) and "no direction" in each[0].reason
+    assert each[1].phrase == ("", "left-up")
+
+
+def test_translate_cli_refuses_in_one_line_and_translates_the_rest(project, tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["translate", "move it up and down", "lift it a bit", "--models-dir",
+                                      str(project / "models"), "--out", str(out)])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert result.stderr.splitlines() == ["error: 'move it up and down': refused (confidence 1.000): contradicts "
+                                          "itself: 'up', 'down' name opposite directions (down and up)"]
+    assert result.stdout.startswith("'lift it a bit' -> Move slightly up. ('slightly', 'up') (compose, confidence")
+    assert sorted(p.name for p in out.iterdir()) == ["lift-it-a-bit.csv", "lift-it-a-bit.png"]
+
+
+def test_nearest_phrase_is_the_papers_mapping_with_its_cosine(project):
+    from forcelang.phrases import open_vocabulary
+
+    fl = ForceLanguage.load(project / "models", "DAE_S")
+    fl.params["translate"]["method"] = "nearest_phrase"
+    texts = ["push it sharply to the left", "left and right", "I like apples."]
+    expected = open_vocabulary(texts, encoder=fl.encoder(), table=fl.phrase_table(),
+                               sigma=fl.params["translate"]["sigma"])
+    results = fl.translate_many(texts)  # it refuses nothing
+    assert [r.phrase for r in results] == [p for p, _ in expected]
+    assert [r.confidence for r in results] == pytest.approx([max(s, 0.0) for _, s in expected])
+    assert {r.method for r in results} == {"nearest_phrase"}
