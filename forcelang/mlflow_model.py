@@ -27,7 +27,8 @@ Anything else (both kinds, neither, a text the mapping refuses, a recording too 
 ``INVALID_PARAMETER_VALUE``, which ``mlflow models serve`` answers with HTTP 400 and the message.
 
 The encoder for ``text`` input: by default (``reference``) the model records ``embed.sbert_model`` and resolves it
-when first asked to map a text, exactly as ``forcelang translate`` does (:func:`forcelang.sbert.resolve_model_dir`:
+when first asked to map a text with ``translate.method: nearest_phrase`` (``compose`` needs no encoder), exactly as
+``forcelang translate`` does (:func:`forcelang.sbert.resolve_model_dir`:
 the packaged MiniLM, ``.sbert/`` of the working directory or of the forcelang checkout, a local folder, the local
 Hugging Face cache), so versions do not carry 420 MB of mpnet each; force -> phrase never needs it. ``bundle`` copies
 the encoder folder into the model, for a machine that has forcelang but not the encoder.
