@@ -9,7 +9,8 @@ cannot be read safely is refused with its reason instead of guessed.
 :func:`parse` gives a :class:`Reading` per text, one of three kinds:
 
 - a command: its MVV phrase and a confidence;
-- not a command (no movement verb and no direction word, a question, chatter): the empty phrase, which
+- not a command (no movement verb and no direction word, a question, a statement with "is" and no movement
+  verb, chatter): the empty phrase, which
   ``translate`` turns into no force, as the nearest-phrase mapping does below ``translate.sigma``;
 - refused (:attr:`Reading.refusal` says why): directions that contradict each other on one axis ("left and
   right"), three axes at once (no MVV direction), a movement with no direction ("push harder"), a negation
@@ -207,6 +208,8 @@ def parse(text: str) -> Reading:
     if not words or words[0] in lexicon.QUESTION_WORDS:
         return Reading(EMPTY, 1.0)
     found = _scan(words)
+    if not found.verbs and lexicon.COPULAS.intersection(words):
+        return Reading(EMPTY, 1.0)  # a statement about where something is ("the left one is better")
     if found.directions and all(c < 1.0 for _, c, _ in found.directions) and not found.verbs:
         found.near_miss = max(c for _, c, _ in found.directions)
         found.directions = []  # misspelt direction words alone do not make a command

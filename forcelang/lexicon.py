@@ -19,6 +19,7 @@ names:
 - :data:`IDIOMS`: runs of words that hold a direction word but name none ("all right", "calm down"), dropped
   before parsing, or that name a modifier ("right away").
 - :data:`QUESTION_WORDS`: a text that starts with one is a question, not a command.
+- :data:`COPULAS`: a text with one of them and no movement verb is a statement, not a command.
 - :data:`COMMON_WORDS`: real words a misspelling match must not turn into a command word ("light" is not "right").
 """
 
@@ -58,7 +59,7 @@ DIRECTION_WORDS: dict[str, str] = {w: d for d, words in _DIRECTIONS.items() for 
 
 IMPLIED_DIRECTIONS: dict[str, str] = {"pull": "backward", "draw": "backward", "tug": "backward", "yank": "backward",
                                       "retreat": "backward", "withdraw": "backward", "recede": "backward",
-                                      "advance": "forward", "proceed": "forward"}
+                                      "retract": "backward", "advance": "forward", "proceed": "forward"}
 
 _MODIFIERS: dict[str, tuple[str, ...]] = {
     "slightly": ("slightly", "slight", "a bit", "a little", "a little bit", "a tiny bit", "a touch", "a tad",
@@ -114,8 +115,13 @@ MOVEMENT_VERBS: frozenset[str] = frozenset({
     "budge", "tweak", "adjust", "displace", "transfer", "relocate", "direct", "point", "aim", "angle", "navigate",
     "proceed", "continue", "keep", "make", "do", "start", "shoot", "fly", "run", "walk", "hold", "pressing",
     "lifting", "raising", "lowering", "sliding", "shifting", "bringing", "pushed", "moved", "pulled", "motion",
-    "movement", "shunt", "advance", "withdraw", "recede", "propel", "transport", "back", "pick", "pump",
+    "movement", "shunt", "advance", "withdraw", "recede", "retract", "propel", "transport", "back", "pick", "pump",
 })
+
+#: Forms of "to be": a text with one and no movement verb states where something is ("the left one is better",
+#: "it is up there"); it is not an instruction to move.
+COPULAS: frozenset[str] = frozenset({"is", "are", "was", "were", "am", "isnt", "arent", "wasnt", "werent", "its",
+                                     "thats", "theres", "heres"})
 
 NEGATIONS: frozenset[str] = frozenset({
     "dont", "do not", "not", "never", "no", "stop", "halt", "freeze", "cancel", "abort", "nope", "neither", "nor",
@@ -169,5 +175,6 @@ COMMON_WORDS: frozenset[str] = frozenset({
     "greet", "green", "grate", "grade", "gradual", "rapid", "vapid", "sleigh", "lighthouse", "tonight",
     "alright", "right", "bight", "rigid", "ridge", "fridge", "bridge", "brig", "rig", "dig", "fig", "pig", "wig",
     "rain", "raining", "rained", "rains", "raid", "raised", "trains", "speed", "spend", "sleep", "slept",
+    "side", "sides", "site", "wide", "tide", "aside", "inside", "outside",
     "up", "us", "um", "uh", "ok", "okay", "hi", "hey", "yes", "yeah", "thanks", "thank", "please", "sorry",
 })

@@ -92,7 +92,8 @@ def test_contradictions_movements_without_direction_and_negations_are_refused(te
 
 @pytest.mark.parametrize("text", ["what's the weather like", "thank you", "thanks a lot", "that's right",
                                   "I'll be right back", "what's up", "calm down", "the lights are on", "",
-                                  "where is the left door", "I'm looking forward to lunch"])
+                                  "where is the left door", "I'm looking forward to lunch",
+                                  "the left one is better", "it's up there on the shelf"])
 def test_chatter_is_not_a_command(text):
     reading = parse(text)
     assert reading.phrase == ("", "") and reading.refusal is None and 0.0 <= reading.confidence <= 1.0
@@ -142,3 +143,9 @@ def test_the_everyday_benchmark_meets_the_targets():
     assert mods[commands.to_numpy()].mean() >= 0.85
     assert all(r.refusal is not None or r.phrase == ("", "") for r, c in zip(readings, commands) if not c)
     assert flipped("right", "backward-left") and not flipped("right", "forward-right")
+
+
+def test_a_word_near_a_verb_is_not_read_as_its_manner():
+    """"side" is one edit from "slide" (a verb that implies smoothly): a real word is never a misspelling."""
+    assert parse("move to the left side") == parse("move to the left")
+    assert parse("retract it").phrase == ("", "backward")
