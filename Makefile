@@ -50,6 +50,7 @@ repro: install
 repro-quick: install
 	@git diff --quiet -- params.yaml || { echo "make: params.yaml has uncommitted changes; commit or stash them first (repro-quick puts params.yaml back to HEAD)" >&2; exit 1; }
 	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
+	@$(BIN)/dvc exp remove quick >/dev/null 2>&1 || true   # a rerun replaces the previous quick experiment
 	$(BIN)/dvc exp run -n quick $$($(BIN)/forcelang exp-args params/quick.yaml)
 	git checkout -- params.yaml
 
