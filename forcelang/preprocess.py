@@ -22,8 +22,6 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
-from scipy.ndimage import uniform_filter1d
-from scipy.signal import savgol_filter
 
 from forcelang import vocab
 from forcelang.io import InputError
@@ -157,6 +155,8 @@ def impulse_to_force(impulse: np.ndarray, *, duration: float, smooth: int = 1) -
     j = impulse.reshape(*impulse.shape[:-1], 3, steps)
     force = np.diff(j, axis=-1, prepend=0.0) / (duration / steps)
     if smooth > 1:
+        from scipy.ndimage import uniform_filter1d  # imported here: most stages never smooth, and every stage
+                                                    # process would pay scipy's import
         force = uniform_filter1d(force, size=smooth, axis=-1, mode="nearest")
     return force
 
@@ -179,6 +179,8 @@ def savgol_force(impulse: np.ndarray, *, duration: float, window: int, order: in
                          f"{steps + 1} (the steps and J(0)), got {window}")
     j = impulse.reshape(*impulse.shape[:-1], 3, steps)
     j = np.concatenate([np.zeros((*j.shape[:-1], 1)), j], axis=-1)
+    from scipy.signal import savgol_filter  # imported here, as uniform_filter1d in impulse_to_force
+
     force = savgol_filter(j, window, order, deriv=1, delta=duration / steps, axis=-1, mode="interp")
     return force[..., 1:]
 

@@ -279,7 +279,7 @@ def raw_dataset(raw_dir: Path, fingerprint: Mapping[str, Any]) -> Any:
     from mlflow.data.pandas_dataset import from_pandas
 
     from forcelang.rawdata.manifest import dataset_name
-    from forcelang.rawdata.validation import TRIALS
+    from forcelang.rawdata.layout import TRIALS
 
     participants = list(fingerprint["participants"])
     try:
@@ -321,7 +321,7 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any],
     tags = {KIND_TAG: "pipeline", **({"dvc.exp_name": exp_name} if exp_name else {})}
     found = None
     if raw_dir and Path(raw_dir).is_dir():
-        from forcelang.rawdata import data_fingerprint
+        from forcelang.rawdata.fingerprint import data_fingerprint
         found = data_fingerprint(Path(raw_dir))
         tags.update({"data.fingerprint": str(found["sha256"]), "data.n_participants": str(len(found["participants"])),
                      "data.participants": ",".join(map(str, found["participants"]))})

@@ -4,17 +4,18 @@
 # Its report says at the top that it is a quick run: its numbers are not the paper's protocol (30 seeds, every
 # held-out word, 1024 epochs), only a check that everything runs and roughly where it lands.
 eval:
+  workers: 1                     # each stage's few short fits in its own process: starting a worker pool costs more
   in_distribution:
     seeds: 3
   ood_modifier:
-    words: [slightly, greatly, quickly]
+    words: [slightly, greatly]
   ood_direction:
-    words: [left, forward, up]
+    words: [left, up]
 DMLP_B:
-  epochs: 64
+  epochs: 32
 DMLP_S:
-  epochs: 64
+  epochs: 32
 DAE_B:
-  epochs: 64
+  epochs: 32
 DAE_S:
-  epochs: 64
+  epochs: 32

@@ -76,5 +76,5 @@ def test_the_shipped_protocol_is_the_papers_and_the_quick_one_says_how_it_is_sma
         for key, value in values.items():
             params[section][key] = {**params[section][key], **value} if isinstance(value, dict) else value
     assert protocol_departures(params) == ["3 in-distribution seeds (the paper: 30)",
-                                           "3 held-out modifiers (the paper: all)",
-                                           "3 held-out directions (the paper: all)", "64 epochs (the paper: 1024)"]
+                                           "2 held-out modifiers (the paper: all)",
+                                           "2 held-out directions (the paper: all)", "32 epochs (the paper: 1024)"]

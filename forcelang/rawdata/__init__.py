@@ -12,22 +12,39 @@ data/interim/trials.parquet -> normalize -> ...``. One module per job:
 - :mod:`~forcelang.rawdata.manifest` the ``SHA256SUMS`` of a shipped raw root, checked before ingest reads it
 - :mod:`~forcelang.rawdata.fingerprint` digests of the raw data (tracking, duplicate participants)
 - :mod:`~forcelang.rawdata.pickle_import` the authors' pickles -> participant folders, through an allow-list unpickler
+- :mod:`~forcelang.rawdata.layout` the two file names and which folders are participants
+
+The names below are imported on first use (:pep:`562`): a caller that needs only the manifest or the fingerprint
+does not load pandera and the validation tables with it.
 """
 
-from forcelang.rawdata.fingerprint import data_fingerprint, participant_trial_hashes
-from forcelang.rawdata.loading import (
-    ISSUE_COLUMNS, TABLE_COLUMNS, RawDataError, issues_frame, load_raw, participant_folders, read_participant,
-    validate_path,
-)
-from forcelang.rawdata.manifest import MANIFEST, check_manifest, dataset_name, manifest_status
-from forcelang.rawdata.pickle_import import UnsafePickleError, import_pickles, load_trial_pickle
-from forcelang.rawdata.validation import (
-    FORCES, TRIALS, Problem, check_participant, read_forces, validate_forces, validate_participant,
-)
+from __future__ import annotations
 
-__all__ = [
-    "FORCES", "ISSUE_COLUMNS", "MANIFEST", "TABLE_COLUMNS", "TRIALS", "Problem", "RawDataError", "UnsafePickleError",
-    "check_manifest", "check_participant", "data_fingerprint", "dataset_name", "import_pickles", "issues_frame", "load_raw",
-    "load_trial_pickle", "manifest_status", "participant_folders", "participant_trial_hashes", "read_forces",
-    "read_participant", "validate_forces", "validate_participant", "validate_path",
-]
+import importlib
+from typing import Any
+
+_HOME = {
+    "data_fingerprint": "fingerprint", "participant_trial_hashes": "fingerprint",
+    "ISSUE_COLUMNS": "loading", "TABLE_COLUMNS": "loading", "RawDataError": "loading", "issues_frame": "loading",
+    "load_raw": "loading", "read_participant": "loading", "validate_path": "loading",
+    "FORCES": "layout", "TRIALS": "layout", "participant_folders": "layout",
+    "MANIFEST": "manifest", "check_manifest": "manifest", "dataset_name": "manifest", "manifest_status": "manifest",
+    "UnsafePickleError": "pickle_import", "import_pickles": "pickle_import", "load_trial_pickle": "pickle_import",
+    "Problem": "problems",
+    "check_participant": "validation", "read_forces": "validation", "validate_forces": "validation",
+    "validate_participant": "validation",
+}
+
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOME))

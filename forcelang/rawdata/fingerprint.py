@@ -12,9 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from forcelang.rawdata.loading import participant_folders, read_participant
-from forcelang.rawdata.validation import FORCES, TRIALS
-from forcelang.schemas import SAMPLE_COLUMNS
+from forcelang.rawdata.layout import FORCES, TRIALS, participant_folders
 
 
 def data_fingerprint(raw_dir: str | Path) -> dict:
@@ -32,6 +30,9 @@ def data_fingerprint(raw_dir: str | Path) -> dict:
 def participant_trial_hashes(folder: str | Path) -> set[str]:
     """A sha256 per valid trial of its label (phrase, modifier, direction) and samples, independent of the folder
     name, the procedure and the trial id, so that a copied or renumbered participant is recognised."""
+    from forcelang.rawdata.loading import read_participant  # the validation machinery, only where it is needed
+    from forcelang.schemas import SAMPLE_COLUMNS
+
     table, _ = read_participant(folder)
     hashes = set()
     for row in table.itertuples(index=False):

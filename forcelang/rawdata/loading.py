@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from forcelang.rawdata.layout import participant_folders
 from forcelang.rawdata.manifest import MANIFEST, check_manifest
 from forcelang.rawdata.validation import (
     FORCES, TRIALS, CheckedParticipant, Problem, check_participant, limits,
@@ -102,16 +103,6 @@ def read_participant(folder: str | Path, *, duration: float | None = None,
 
 
 # ------------------------------------------------------------------------------------------------- raw roots
-
-
-def participant_folders(path: str | Path) -> list[Path]:
-    """The participant folders under ``path``: ``path`` itself if it holds raw CSVs or no subfolders, else its
-    (non-hidden) subfolders, sorted by name."""
-    path = Path(path)
-    if not path.is_dir() or (path / TRIALS).exists() or (path / FORCES).exists():
-        return [path]
-    subfolders = sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith("."))
-    return subfolders or [path]
 
 
 def validate_path(path: str | Path, *, duration: float | None = None,

@@ -33,6 +33,7 @@ from forcelang.rawdata.plausibility import (
     Limits, keys_of, limits, range_problems, runs, time_failures, trial_failures,
 )
 from forcelang.rawdata.problems import FAILURE_COLUMNS, Problem, also
+from forcelang.rawdata.layout import FORCES, TRIALS
 from forcelang.schemas import FORCES_COLUMNS, SAMPLE_COLUMNS, SCHEMAS, TRIALS_COLUMNS, VOCABULARY
 from forcelang.vocab import compound_direction
 
@@ -41,7 +42,6 @@ __all__ = [
     "read_forces", "validate_forces", "validate_participant",
 ]
 
-TRIALS, FORCES = "trials.csv", "forces.csv"
 
 
 @dataclass(frozen=True)
