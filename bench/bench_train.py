@@ -27,7 +27,7 @@ forward pass in an autocast context (enabled for bf16 only).
   plain ``addmm`` + ReLU steps on the same shapes (DAE: encoders on ``n`` rows, decoders on the stacked ``2n``), in
   the same precision (bf16: the same autocast), a mean-square loss, backward and a fused Adam step, and nothing
   else (no dropout, noise, phrase loss, contrastive term or progress). ``of bare`` is ours' GFLOP/s over the bare
-  chain's (the issue's target: >= 0.80).
+  chain's (the target: >= 0.80).
 
 FLOPs are counted from the layer sizes only: ``2 * in * out`` per sample per linear layer forward, times 3 for
 forward + backward (nothing subtracted, e.g. for the first layer's unneeded input gradient); the DAE decoders run on
