@@ -193,7 +193,7 @@ _SHARED = [[0.5] * 1000] * 1000  # a million references to one list: a few kB pi
 
 
 @pytest.mark.parametrize("reduce, refused", [
-    ((_RECONSTRUCT, (np.ndarray, (4, 3_000_000), b"d")), "more than the"),  # a (4, 3e6) array from 24 bytes of pickle
+    ((_RECONSTRUCT, (np.ndarray, (4, 3_000_000), b"d")), "more than the"),  # a (4, 3e6) array its bytes cannot hold
     ((_RECONSTRUCT, (np.ndarray, (0,), b"b"), (1, (4, 3_000_000), np.dtype("f8"), False, b"\0" * 8)),
      "more than the"),  # the state names a shape its bytes do not fill
     ((_FROMBUFFER, (b"\0" * 32, np.dtype("f8"), (4, 3_000_000), "C")), "more than the"),
