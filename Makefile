@@ -49,7 +49,7 @@ repro: install
 # paper's protocol; the workspace keeps the quick run's outputs, whose report says so in its first line.
 repro-quick: install
 	@git diff --quiet -- params.yaml || { echo "make: params.yaml has uncommitted changes; commit or stash them first (repro-quick puts params.yaml back to HEAD)" >&2; exit 1; }
-	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
+	@if grep -Eq '^ *sbert_model: *(sentence-transformers/)?all-mpnet-base-v2' params/quick.yaml; then $(MAKE) --no-print-directory sbert; fi
 	@$(BIN)/dvc exp remove quick >/dev/null 2>&1 || true   # a rerun replaces the previous quick experiment
 	$(BIN)/dvc exp run -n quick $$($(BIN)/forcelang exp-args params/quick.yaml)
 	git checkout -- params.yaml

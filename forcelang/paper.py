@@ -22,6 +22,7 @@ from forcelang.models import declared
 
 PUBLISHED_COLUMNS = ("setting", "model", "metric", "value")
 
+PAPER_ENCODER = "all-mpnet-base-v2"
 BASELINE, *NEURAL = AUTHORS_MODELS  # SVM_KNN; DMLP_B, DMLP_S, DAE_B, DAE_S
 BINARY, SBERT = ["DMLP_B", "DAE_B"], ["DMLP_S", "DAE_S"]
 
@@ -144,7 +145,7 @@ def claims_table(summary: Mapping[str, Any]) -> list[str]:
 def protocol_departures(params: Mapping[str, Any]) -> list[str]:
     """How a run's protocol is smaller than the paper's, in words ("3 seeds", "2 held-out modifiers", "64 epochs"):
     fewer in-distribution seeds than 30, a list of held-out words instead of ``all``, fewer epochs than 1024 for a
-    neural model. Empty for the paper's protocol."""
+    neural model, another sentence encoder than the paper's. Empty for the paper's protocol."""
     ev, out = params["eval"], []
     settings = ev["settings"]
     if "in_distribution" in settings and ev["in_distribution"]["seeds"] < 30:
@@ -156,4 +157,8 @@ def protocol_departures(params: Mapping[str, Any]) -> list[str]:
     epochs = sorted({params[m]["epochs"] for m in declared(params) if "epochs" in params[m]})
     if epochs and epochs != [1024]:
         out.append(f"{'/'.join(map(str, epochs))} epochs (the paper: 1024)")
+    encoders = {str(params[section]["sbert_model"]).removeprefix("sentence-transformers/")
+                for section in ("embed", "metrics")}
+    if encoders != {PAPER_ENCODER}:
+        out.append(f"the {' and '.join(sorted(encoders))} encoder (the paper: {PAPER_ENCODER})")
     return out
