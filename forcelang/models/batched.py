@@ -24,8 +24,8 @@ How it reproduces the separate fit of each split:
   only; one fused Adam steps every split's own parameter tensors, with the lr, betas, eps and step count of the
   separate fit: each split's own moments and the update of its own Adam.
 
-On the CPU, in fp32, splits of one size (the in-distribution setting) train bit for bit as their separate fits: the
-CPU's ``bmm`` is a loop of ``mm`` calls, and :func:`linear` and :func:`products` make the calls, and the bias sums,
+On the CPU, in fp32, splits of one size (the in-distribution setting) train as their separate fits to the last bits,
+and bit for bit where the CPU's ``bmm`` is a loop of ``mm`` calls (vector units differ here), since :func:`linear` and :func:`products` make the calls, and the bias sums,
 that the separate fit's ``nn.Linear`` and similarity matrices make, forward and backward. Splits of different sizes,
 bf16 and a GPU's batched kernels may sum in another order: float rounding, which Adam (dividing each gradient by its
 own size) grows over the epochs, so ``train.batched`` is a result param, as ``train.threads`` is. The per-split

@@ -159,14 +159,23 @@ def test_the_other_loss_forms_are_reproduced_too(name: str, overrides: dict, stu
 
 
 @pytest.mark.parametrize("name", NEURAL)
-def test_splits_of_one_size_train_bit_for_bit_as_separate_fits_on_the_cpu(name: str, study) -> None:
-    """No padding, fp32, the CPU (whose bmm is a loop of the separate fit's mm calls): the same bits."""
+def test_splits_of_one_size_train_as_separate_fits_to_the_last_bits_on_the_cpu(name: str, study) -> None:
+    """No padding, fp32, the CPU: the same phrases, and forces and weights equal to float32 rounding (1e-6).
+
+    Where the CPU's batched matmul is a loop of the separate fit's matmuls the two are the same bits (AVX2); on
+    other vector units its kernels may sum in another order, and the fits then part in the last bits (AVX-512:
+    ~2e-7 for the DMLPs). A real difference of method, a missed draw or a wrong row, is orders of magnitude larger."""
     separate, together = separate_and_together(name, small_params(), study, rows=[(0, 36), (36, 72), (72, 108)])
     impulse, phrases = study
     for alone, batched in zip(separate, together):
         want, got = outputs(alone, impulse, phrases), outputs(batched, impulse, phrases)
-        assert all(np.array_equal(got[key], want[key]) for key in want), name
-        assert all(torch.equal(a, b) for a, b in zip(alone.nets_.parameters(), batched.nets_.parameters()))
+        for key in want:
+            if np.asarray(want[key]).dtype.kind == "f":
+                np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-6, err_msg=f"{name}: {key}")
+            else:
+                assert np.array_equal(got[key], want[key]), f"{name}: {key}"
+        for a, b in zip(alone.nets_.parameters(), batched.nets_.parameters()):
+            torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-7)
         assert batched.loss_ == pytest.approx(alone.loss_, rel=1e-6)  # the value's sums run in another order
 
 
