@@ -1,7 +1,10 @@
 # raw -> ingest -> normalize -> resample -> embed -> splits -> evaluate@(setting, model) -> report
 #                                                    \-> train@model -> models/ -> roundtrip -> report, translate / describe
 # Each stage lists exactly the code, data and params it reads, so DVC reruns only what a change touches (all but
-# forcelang/tracking.py, which every stage imports and which changes no output: editing it reruns nothing). Every path
+# forcelang/tracking.py, which every stage imports and which changes no output: editing it reruns nothing).
+# Every output DVC caches, but the report's metrics and figures, which are committed with dvc.lock: an output with
+# `cache: false` or `persist: true` keeps DVC's run-cache off for its stage, and the run-cache is what lets a queued
+# experiment restore every stage it does not change (docs/mlflow.md, "Experiments"). Every path
 # comes from params.yaml's `paths` (the stages read the same keys), every model from its `models`: the `_b` and `_s`
 # matrices are the binary and SBERT models, which differ in one input (the SBERT phrase table).
 stages:
@@ -21,8 +24,7 @@ stages:
       - preprocess.duration
     outs:
       - ${paths.trials}
-      - ${paths.ingest_issues}:
-          cache: false
+      - ${paths.ingest_issues}
 
   normalize:
     cmd: python -m stages.normalize
@@ -37,8 +39,7 @@ stages:
       - preprocess.normalize
     outs:
       - ${paths.normalized}
-      - ${paths.norm_stats}:
-          cache: false
+      - ${paths.norm_stats}
 
   resample:
     cmd: python -m stages.resample
@@ -119,6 +120,8 @@ stages:
       - forcelang/progress.py
       - forcelang/sbert.py
       - forcelang/evaluate.py
+      - forcelang/checkpoints.py
+      - forcelang/protocol.py
       - forcelang/metrics.py
       - forcelang/pool.py
       - forcelang/models
@@ -135,8 +138,7 @@ stages:
       - train.device
       - train.batched
     outs:
-      - ${paths.eval}/${item.setting}/${item.model}:
-          persist: true   # per-split checkpoints inside survive an interrupted run (keyed by inputs + params)
+      - ${paths.eval}/${item.setting}/${item.model}   # split checkpoints: paths.checkpoints, outside
 
   evaluate_s:
     matrix:
@@ -154,6 +156,8 @@ stages:
       - forcelang/progress.py
       - forcelang/sbert.py
       - forcelang/evaluate.py
+      - forcelang/checkpoints.py
+      - forcelang/protocol.py
       - forcelang/metrics.py
       - forcelang/pool.py
       - forcelang/models
@@ -169,8 +173,7 @@ stages:
       - train.device
       - train.batched
     outs:
-      - ${paths.eval}/${item.setting}/${item.model}:
-          persist: true
+      - ${paths.eval}/${item.setting}/${item.model}
 
   train_b:
     matrix:
@@ -254,8 +257,7 @@ stages:
       - translate.direction_join
       - embed.sbert_model
     outs:
-      - ${paths.roundtrip}:
-          cache: false
+      - ${paths.roundtrip}
 
   report:
     cmd: python -m stages.report
@@ -286,18 +288,12 @@ stages:
     params:   # the whole file: the configuration section names every param that departs from the authors' code
       - params.yaml:
     outs:
-      - ${paths.report}/results.parquet:
-          cache: false
-      - ${paths.report}/figures:
-          cache: false
-      - ${paths.report}/examples.csv:
-          cache: false
-      - ${paths.report}/README.md:
-          cache: false
-    metrics:
+      - ${paths.report}/results.parquet
+      - ${paths.report}/examples.csv
+      - ${paths.report}/README.md
+    metrics:   # in git (cache: false), so that `dvc exp show` and `dvc metrics diff` read the committed baseline
       - ${paths.report}/metrics.json:
           cache: false
-
-# Every figure of the report stage (heatmaps per setting and per held-out word, example translations).
-plots:
-  - ${paths.report}/figures
+    plots:     # every figure (heatmaps per setting and per held-out word, example translations), in git likewise
+      - ${paths.report}/figures:
+          cache: false

@@ -171,6 +171,8 @@ paths:                           # every file between stages, written once: dvc.
   word_embeddings: data/processed/word_embeddings.npz
   splits: data/processed/splits  # <setting>.json
   eval: reports/eval             # <setting>/<MODEL>/
+  checkpoints: .checkpoints      # <setting>/<MODEL>/<split>.{npz,json}: finished splits, so an interrupted evaluation
+                                 # resumes; outside every DVC output (git-ignored, safe to delete)
   models: models                 # <MODEL>/
   roundtrip: reports/roundtrip.csv
   published: data/published/paper.csv  # the paper's 75 heatmap values (data/published/README.md), beside the report's

@@ -33,7 +33,8 @@ import typer
 import yaml
 
 from forcelang import io
-from forcelang.evaluate import CHECKPOINT_ARRAYS, CHECKPOINTS, Inputs, _load_data
+from forcelang.checkpoints import ARRAYS as CHECKPOINT_ARRAYS
+from forcelang.evaluate import Inputs, _load_data
 from forcelang.pool import Pool, resolve_workers
 from forcelang.simulate import simulate_study
 
@@ -95,8 +96,8 @@ def run_stage(folder: Path, params: dict, model: str, backend: str) -> float:
 def identical(a: Path, b: Path) -> bool:
     if not pd.read_parquet(a / "splits.parquet").equals(pd.read_parquet(b / "splits.parquet")):
         return False
-    for path in (a / CHECKPOINTS).glob("*.npz"):
-        got, want = io.load_npz(path), io.load_npz(b / CHECKPOINTS / path.name)
+    for path in (a / "checkpoints").glob("*.npz"):
+        got, want = io.load_npz(path), io.load_npz(b / "checkpoints" / path.name)
         if not all(np.array_equal(got[k], want[k]) for k in CHECKPOINT_ARRAYS):
             return False
     return True
@@ -153,7 +154,7 @@ def main(
             same = identical(folder / "runs" / "dask" / model, folder / "runs" / "loky" / model)
             for backend in BACKENDS:
                 fits = sum(io.read_json(p)["fit_seconds"]
-                           for p in (folder / "runs" / backend / model / CHECKPOINTS).glob("*.json"))
+                           for p in (folder / "runs" / backend / model / "checkpoints").glob("*.json"))
                 print(f"{model:>8} {backend:>7} {min(walls[backend]):>7.1f} {fits:>11.1f}  {'yes' if same else 'NO'}")
         paths = {k: folder / v for k, v in params["paths"].items()}
         inputs = Inputs(profiles=paths["profiles"], index=paths["index"], words=paths["word_embeddings"])

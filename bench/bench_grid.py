@@ -30,7 +30,7 @@ import pandas as pd
 import typer
 
 from forcelang import io, metrics, sbert, vocab
-from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting, split_seed
+from forcelang.evaluate import Inputs, evaluate_setting, split_seed
 from forcelang.models import declared, make_model, phrase_vectors, spec
 from forcelang.models.training import set_threads
 from forcelang.pool import resolve_workers
@@ -95,7 +95,7 @@ def full_protocol_seconds(out: Path, models: list[str], params: dict, epochs: in
     """Extrapolated wall time of every model on ``n_splits`` full-epoch splits, spread over the workers."""
     total = 0.0
     for model in models:
-        fits = [io.read_json(p)["fit_seconds"] for p in (out / model / CHECKPOINTS).glob("*.json")]
+        fits = [io.read_json(p)["fit_seconds"] for p in (out / model / "checkpoints").glob("*.json")]
         factor = FULL_EPOCHS / epochs if "epochs" in params[model] else 1.0
         total += float(np.mean(fits)) * factor * n_splits
     return total / resolve_workers(params["eval"].get("workers", "auto"), n_splits)

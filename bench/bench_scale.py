@@ -32,7 +32,7 @@ import typer
 import yaml
 
 from forcelang import io
-from forcelang.evaluate import CHECKPOINTS, Inputs, evaluate_setting
+from forcelang.evaluate import Inputs, evaluate_setting
 from forcelang.models import declared, spec
 from forcelang.pool import resolve_workers
 from forcelang.simulate import simulate_study
@@ -120,7 +120,7 @@ def main(
                     start = time.perf_counter()
                     evaluate_setting("in_distribution", name, splits=splits, params=run, inputs=inputs,
                                      out_dir=out, workers=workers, progress=False)
-                    fits = [io.read_json(p)["fit_seconds"] for p in (out / CHECKPOINTS).glob("*.json")]
+                    fits = [io.read_json(p)["fit_seconds"] for p in (out / "checkpoints").glob("*.json")]
                     timings[e] = (float(np.mean(fits)), time.perf_counter() - start)
                 per_model[name], stage_wall = (at_full_epochs(timings, epochs) if neural else timings[None])
                 wall += stage_wall

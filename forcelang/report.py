@@ -1,8 +1,8 @@
 """The report of docs/method.md §8: tables, 95% intervals, heatmaps, example translations and ``reports/README.md``.
 
 Where it sits: last stage of the pipeline. ``python -m stages.report`` reads every
-``<paths.eval>/<setting>/<MODEL>/{splits.parquet, trials.parquet, predictions.npz}`` of ``eval.settings`` x the
-declared models (``params.yaml``'s ``models``) plus ``paths.profiles``, ``paths.index`` and writes into
+``<paths.eval>/<setting>/<MODEL>/{splits.parquet, trials.parquet, predictions.npz, fits.json}`` of
+``eval.settings`` x the declared models (``params.yaml``'s ``models``) plus ``paths.profiles``, ``paths.index`` and writes into
 ``paths.report`` (``reports/``):
 
 - ``results.parquet``: setting, split, held_out, model, metric, value (one row per setting, split, model, metric);
@@ -237,12 +237,18 @@ def _cell(stats: Mapping[str, Any], bold: bool) -> str:
     return f"**{text}**" if bold else text
 
 
-def fit_precisions(eval_dir: str | os.PathLike, field: str = "precision") -> list[str]:
-    """The precisions the neural fits ran in (``train.precision: auto`` resolves per machine), from the splits'
-    checkpoint records ``<eval_dir>/<setting>/<model>/checkpoints/<split>.json``; ``field="device"``: the devices
-    they ran on (``train.device: auto``)."""
-    found = {io.read_json(f).get(field) for f in Path(eval_dir).glob("*/*/checkpoints/*.json")}
-    return sorted(p for p in found if p)
+def fit_precisions(eval_dir: str | os.PathLike, settings: Sequence[str], models: Sequence[str],
+                   field: str = "precision") -> list[str]:
+    """The precisions the fits of ``settings`` x ``models`` ran in (``train.precision: auto`` resolves per machine),
+    from each evaluation output's ``fits.json``; ``field="device"``: the devices they ran on (``train.device:
+    auto``). Only the settings and models of this run count, whatever else ``eval_dir`` holds."""
+    found: set[str] = set()
+    for setting in settings:
+        for model in models:
+            path = Path(eval_dir) / setting / model / "fits.json"
+            if path.is_file():
+                found.update(io.read_json(path)[field])
+    return sorted(found)
 
 
 def configuration(params: Mapping[str, Any], encoders: Mapping[str, str],
@@ -407,7 +413,8 @@ def write_report(
     io.write_json(out / "metrics.json", summary)
     io.write_csv(out / "examples.csv", pd.concat(example_tables, ignore_index=True))
     config = [] if params is None or encoders is None else configuration(
-        params, encoders, fit_precisions(eval_dir), fit_precisions(eval_dir, "device"),
+        params, encoders, fit_precisions(eval_dir, settings, models),
+        fit_precisions(eval_dir, settings, models, "device"),
         data=describe_data(params["data"]["raw_dir"], index))
     cycles = pd.read_csv(roundtrip_path) if roundtrip_path is not None else None
     against = [] if published is None else against_paper(summary, published, paper_figures,

@@ -1,6 +1,7 @@
 """Stage ``evaluate_{b,s}@SETTING-MODEL``: train MODEL on every split of SETTING and score it.
 
-``python -m stages.evaluate SETTING MODEL`` -> ``<paths.eval>/SETTING/MODEL/`` (see ``forcelang.evaluate``).
+``python -m stages.evaluate SETTING MODEL`` -> ``<paths.eval>/SETTING/MODEL/`` (see ``forcelang.evaluate``), with
+the split checkpoints in ``<paths.checkpoints>/SETTING/MODEL/`` (``forcelang.checkpoints``), outside the output.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ from pathlib import Path
 import typer
 
 from forcelang import io, tracking
-from forcelang.evaluate import Inputs, ProtocolProgress, evaluate_setting
+from forcelang.evaluate import Inputs, evaluate_setting
 from forcelang.models import spec
 from forcelang.progress import progress_enabled
+from forcelang.protocol import ProtocolProgress, store_of
 
 
 def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
@@ -34,7 +36,8 @@ def main(setting: str = typer.Argument(..., help="a setting of eval.settings"),
                             dataset="evaluation") as run:
         summary = evaluate_setting(
             setting, model, splits=splits[setting], params=params, inputs=inputs,
-            out_dir=Path(paths["eval"]) / setting / model, workers=params["eval"]["workers"],
+            out_dir=Path(paths["eval"]) / setting / model, checkpoints=store_of(params, setting, model).folder,
+            workers=params["eval"]["workers"],
             protocol=ProtocolProgress.scan(params, setting, model) if progress_enabled() else None,
         )
         log_setting(run, setting, model, summary.split_means, [s["name"] for s in splits[setting]])

@@ -14,7 +14,9 @@ import pytest
 
 from conftest import repo_params
 from forcelang import io, metrics, vocab
-from forcelang.evaluate import Inputs, ProtocolProgress, code_hash, evaluate_setting, split_key, split_seed
+from forcelang.checkpoints import code_hash, split_key
+from forcelang.evaluate import Inputs, evaluate_setting, split_seed
+from forcelang.protocol import ProtocolProgress
 from forcelang.models import batched
 from forcelang.phrases import PhraseTable, metric_words
 from forcelang.splits import make_splits
@@ -200,7 +202,7 @@ def test_protocol_progress_counts_every_stages_splits_and_estimates_the_rest(dat
     model's mean recorded fit time (or the mean over all models), divided over the workers."""
     inputs, index = data
     params = tiny_params()
-    params["paths"] = {**params["paths"], "splits": str(tmp_path / "splits"), "eval": str(tmp_path / "eval")}
+    params["paths"] = {**params["paths"], "splits": str(tmp_path / "splits"), "checkpoints": str(tmp_path / "ckpt")}
     params["eval"]["settings"] = ["in_distribution", "ood_direction"]
     params["models"] = {"binary": {"SVM_KNN": "svm_knn", "DMLP_B": "dmlp"}, "sbert": {}}
     splits = {"in_distribution": make_splits(index, "in_distribution", seed=0,
@@ -210,7 +212,7 @@ def test_protocol_progress_counts_every_stages_splits_and_estimates_the_rest(dat
         io.write_json(tmp_path / "splits" / f"{setting}.json", {setting: found})
     assert len(splits["ood_direction"]) == 3
     for setting, model, seconds in [("in_distribution", "DMLP_B", [10.0, 20.0]), ("ood_direction", "SVM_KNN", [1.0])]:
-        folder = tmp_path / "eval" / setting / model / "checkpoints"
+        folder = tmp_path / "ckpt" / setting / model
         folder.mkdir(parents=True)
         for i, s in enumerate(seconds):
             io.write_json(folder / f"s{i}.json", {"fit_seconds": s})

@@ -17,7 +17,9 @@ from distributed import Client, LocalCluster
 
 from conftest import REPO
 from forcelang import io
-from forcelang.evaluate import CHECKPOINT_ARRAYS, ProtocolProgress, evaluate_setting
+from forcelang.checkpoints import ARRAYS as CHECKPOINT_ARRAYS
+from forcelang.evaluate import evaluate_setting
+from forcelang.protocol import ProtocolProgress
 from forcelang.splits import make_splits
 from test_evaluate import data, tiny_params  # noqa: F401 (data: the fixture of a tiny study)
 
@@ -116,12 +118,12 @@ def test_a_failed_split_keeps_the_splits_that_finished(data, tmp_path, backend):
 
 def other_code(on: bool) -> None:
     """Run in each worker: its forcelang source hashes to another value (``on``), or to its own again."""
-    import forcelang.evaluate as evaluate
+    import forcelang.checkpoints as checkpoints
 
     if on:
-        evaluate._own_code_hash, evaluate._process_code_hash = evaluate._process_code_hash, lambda: "f" * 64
+        checkpoints._own_code_hash, checkpoints._process_code_hash = checkpoints._process_code_hash, lambda: "f" * 64
     else:
-        evaluate._process_code_hash = evaluate._own_code_hash
+        checkpoints._process_code_hash = checkpoints._own_code_hash
 
 
 def test_a_worker_with_other_forcelang_code_refuses_to_fit(data, tmp_path, cluster):

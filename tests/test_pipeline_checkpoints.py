@@ -55,6 +55,11 @@ def eval_dir(root: Path, model: str) -> Path:
     return root / "reports" / "eval" / SETTING / model
 
 
+def checkpoint_dir(root: Path, model: str) -> Path:
+    """The stage's checkpoint store (params.yaml paths.checkpoints), outside its DVC output."""
+    return root / ".checkpoints" / SETTING / model
+
+
 def clone(src: Path, dest: Path) -> Path:
     shutil.copytree(src, dest, symlinks=True)
     return dest
@@ -89,7 +94,7 @@ def test_code_edit_reruns_the_stage_and_refits_every_split(prepared, tmp_path):
     stage = f"evaluate_b@{SETTING}-SVM_KNN"
     assert ran(dvc(root, "repro", stage), stage)
     before = pd.read_parquet(eval_dir(root, "SVM_KNN") / "splits.parquet")
-    checkpoints = eval_dir(root, "SVM_KNN") / "checkpoints"
+    checkpoints = checkpoint_dir(root, "SVM_KNN")
     keys = {p.name: json.loads(p.read_text())["key"] for p in checkpoints.glob("*.json")}
     assert sorted(keys) == ["seed00.json", "seed01.json", "seed02.json"]
 
@@ -140,7 +145,7 @@ def watch_and_kill(root: Path, stage: str, module: str, when) -> None:
 
 
 def first_checkpoint(model: str):
-    return lambda root, _seconds: any((eval_dir(root, model) / "checkpoints").glob("*.json"))
+    return lambda root, _seconds: any(checkpoint_dir(root, model).glob("*.json"))
 
 
 @pytest.mark.parametrize("stage, model", [(EVAL_B, "DMLP_B"), (EVAL_S, "DMLP_S")])
@@ -148,7 +153,7 @@ def test_evaluation_killed_after_its_first_split_resumes_to_the_uninterrupted_ou
         stage, model, prepared, reference, tmp_path):
     root = clone(prepared, tmp_path / "p")
     watch_and_kill(root, stage, "stages.evaluate", first_checkpoint(model))
-    checkpoints = eval_dir(root, model) / "checkpoints"
+    checkpoints = checkpoint_dir(root, model)
     finished = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in checkpoints.glob("*.json")}
     assert 1 <= len(finished) < 3, f"the kill should fall between splits, found {sorted(finished)}"
     assert not (eval_dir(root, model) / "splits.parquet").exists()
