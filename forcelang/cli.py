@@ -1,6 +1,6 @@
 """The ``forcelang`` command: raw data in, trained translators out, and the tools around the pipeline.
 
-Commands: simulate, validate, import-pickles, add-participant, translate, describe, fetch-sbert, exp-args.
+Commands: simulate, validate, import-pickles, add-participant, translate, describe, serve, fetch-sbert, exp-args.
 
 User errors (a bad file, a missing model, no project here) end as one line per problem on stderr, ``error: ...``
 saying what is wrong, where, and what to do, and exit code 1 (2 for usage errors, as click has it); only a bug
@@ -270,6 +270,37 @@ def exp_args(
     if not isinstance(values, dict):
         raise UserError(f"{file}: expected a mapping of params sections, e.g. `train: {{epochs: 10}}`")
     typer.echo(" ".join(flags("", values)))
+
+
+@app.command()
+def serve(
+    model: str = typer.Argument("DAE_S", help="A model name, served as models:/forcelang-MODEL@paper, or an MLflow "
+                                              "model URI (models:/forcelang-DAE_S/3, runs:/<run id>/DAE_S)."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
+    port: int = typer.Option(5001, "--port", "-p", help="Port to listen on."),
+) -> None:
+    """Serve a registered translator over HTTP (POST /invocations) with `mlflow models serve`, in this environment:
+    the project's MLflow store unless MLFLOW_TRACKING_URI is set (docs/serving.md)."""
+    import os
+    import shutil
+
+    from forcelang.tracking import tracking_uri
+
+    uri = model if model.startswith(("models:/", "runs:/")) or "://" in model else f"models:/forcelang-{model}@paper"
+    store = tracking_uri()
+    if store.startswith("sqlite:///") and not Path(store.removeprefix("sqlite:///").split("?")[0]).is_file():
+        raise UserError(f"no MLflow store at {store.removeprefix('sqlite:///').split('?')[0]}: run `dvc repro` in the "
+                        "project (tracking on) to register the translators, or set MLFLOW_TRACKING_URI")
+    # mlflow models serve starts uvicorn by name: this environment's scripts come first on PATH, so the server runs
+    # here whether or not the caller put .venv/bin on PATH.
+    here = str(Path(sys.executable).parent)
+    env = {**os.environ, "MLFLOW_TRACKING_URI": store, "PATH": os.pathsep.join([here, os.environ.get("PATH", "")])}
+    mlflow = shutil.which("mlflow", path=env["PATH"])
+    if mlflow is None:
+        raise UserError(f"no `mlflow` command in {here} or on PATH: install forcelang's requirements (make install)")
+    argv = [mlflow, "models", "serve", "-m", uri, "--env-manager", "local", "--host", host, "-p", str(port)]
+    typer.echo(f"serving {uri} from {store} on http://{host}:{port}/invocations", err=True)
+    os.execve(mlflow, argv, env)
 
 
 def main(argv: Optional[List[str]] = None) -> None:

@@ -288,15 +288,14 @@ def post(port: int, body: dict) -> tuple[int, dict]:
 @pytest.mark.slow
 def test_mlflow_models_serve_answers_phrase_to_force_and_force_to_phrase(project):
     port = free_port()
-    env = {**os.environ, "PATH": f"{VENV_BIN}:{os.environ.get('PATH', '/usr/bin:/bin')}",
-           "MLFLOW_TRACKING_URI": f"sqlite:///{project / 'mlflow.db'}"}
-    server = subprocess.Popen([str(VENV_BIN / "mlflow"), "models", "serve", "-m", "models:/forcelang-DAE_S/latest",
-                               "--env-manager", "local", "--host", "127.0.0.1", "-p", str(port)],
+    # as the docs' line is pasted: the project's store found from the working directory, the venv not on PATH
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"} | {"PATH": "/usr/bin:/bin"}
+    server = subprocess.Popen([str(VENV_BIN / "forcelang"), "serve", "DAE_S", "--port", str(port)],
                               cwd=project, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 180
         while True:
-            assert server.poll() is None, f"mlflow models serve exited: {server.stdout.read()[-3000:]}"
+            assert server.poll() is None, f"forcelang serve exited: {server.stdout.read()[-3000:]}"
             try:
                 urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=2)
                 break
