@@ -6,14 +6,17 @@ Each command is driven with bad input through typer's CliRunner; describe of a b
 
 from __future__ import annotations
 
+import itertools
 import os
 import pickle
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import typer
 import yaml
 from typer.testing import CliRunner
 
@@ -42,6 +45,53 @@ def project(tmp_path: Path) -> Path:
     shutil.copy(REPO / "params.yaml", tmp_path / "params.yaml")
     (tmp_path / "models").mkdir()
     return tmp_path
+
+
+HELP_COMMANDS = [[]] + [[name] for name in typer.main.get_command(app).commands]
+#: What typer's own rendering would show: reST or Markdown backticks, Rich's panels, ``<bool>`` / ``<list[Path]>``
+#: type columns, ``{out}`` arguments.
+NOT_CLICK_HELP = re.compile(r"`|[╭│╰]|<(bool|str|int|float|path|file|list\[)|\{\w+\}")
+
+
+def _section(text: str, title: str) -> list[str]:
+    """The lines of help section ``title`` ("Options:", "Arguments:"), up to the next blank line."""
+    lines = text.splitlines()
+    if f"{title}:" not in lines:
+        return []
+    start = lines.index(f"{title}:") + 1
+    return list(itertools.takewhile(str.strip, lines[start:]))
+
+
+@pytest.mark.parametrize("command", HELP_COMMANDS, ids=lambda c: " ".join(c) or "forcelang")
+def test_help_reads_as_click_help(command):
+    """Plain text, upper-case argument names in the usage line and the argument list, a type after each option
+    that takes a value and none after a flag."""
+    result = CliRunner().invoke(app, [*command, "--help"], prog_name="forcelang", terminal_width=100)
+    assert result.exit_code == 0, result.output
+    text = result.output
+    assert not NOT_CLICK_HELP.search(text), NOT_CLICK_HELP.search(text)
+    usage = text.splitlines()[0].split()
+    assert usage[:2 + len(command)] == ["Usage:", "forcelang", *command], usage
+    pieces = usage[2 + len(command):]
+    assert pieces[0] == "[OPTIONS]", usage
+    for piece in pieces[1:]:
+        assert re.fullmatch(r"\[?[A-Z][A-Z0-9_]*( \[ARGS\])?\]?(\.\.\.)?", piece), usage
+    for row in _section(text, "Arguments"):
+        if not row.startswith("    "):  # not a continuation line
+            assert re.match(r"  [A-Z][A-Z0-9_]*(\.\.\.)?  ", row), row
+    group = typer.main.get_command(app)
+    shown = group.commands[command[0]] if command else group
+    params = {opt: p for p in shown.get_params(typer.Context(shown)) for opt in p.opts}  # --help included
+    rows = [row for row in _section(text, "Options") if row.lstrip().startswith("-")]
+    assert rows, text
+    for row in rows:
+        words = re.split(r"\s{2,}", row.strip())[0].replace(",", "").split()
+        names, metavar = [w for w in words if w.startswith("-")], [w for w in words if not w.startswith("-")]
+        param = params[names[-1]]
+        if param.is_flag or param.count:
+            assert metavar == [], row
+        else:
+            assert len(metavar) == 1 and re.fullmatch(r"[A-Z]+", metavar[0]), row
 
 
 def test_import_pickles_of_a_bad_pickle_is_one_line(tmp_path):
