@@ -51,16 +51,23 @@ USER_ERRORS = (
 
 
 def user_error_lines(err: BaseException) -> list[str] | None:
-    """The lines a user error is reported in (one per problem), or None for an exception that is a bug."""
+    """The lines a user error is reported in, or None for an exception that is a bug.
+
+    One ``error: ...`` line per problem, so that counting those lines counts the problems. A
+    :class:`~forcelang.rawdata.RawDataError` of several problems ends in a plain line with their count and its
+    summary (``2 problem(s) in SRC; nothing was copied to RAW``); a single problem's line ends in what was done
+    about it instead (``error: SRC/forces.csv, row 3, column t: ...; nothing was copied to RAW``).
+    """
     types = tuple(getattr(sys.modules[module], name) for module, name in USER_ERRORS if module in sys.modules)
     if not isinstance(err, types):
         return None
     problems = getattr(err, "problems", None)
-    if problems is not None:  # RawDataError: its first line says how many problems in what
-        head = str(err).splitlines()[0].rstrip(":")
-        if len(problems) == 1:
-            return [f"error: {problems[0]}" + ("; nothing was written" if "nothing was written" in head else "")]
-        return [str(p) for p in problems] + [f"error: {head}"]
+    if problems is not None:  # RawDataError
+        lines = ["error: " + " ".join(str(p).split()) for p in problems]
+        if len(lines) == 1:
+            outcome = err.summary.partition("; ")[2]  # "nothing was written"; "" when the summary says none
+            return [lines[0] + (f"; {outcome}" if outcome else "")]
+        return lines + [f"{len(problems)} {err.summary}"]
     return ["error: " + " ".join(str(err).split())]
 
 
@@ -186,18 +193,13 @@ def add_participant(
     """
     from forcelang import io
     from forcelang.participants import add_participant as _add, describe_status, dvc_status, find_repo
-    from forcelang.rawdata import RawDataError
 
     if raw_dir is None:
         if not Path("params.yaml").is_file():
-            typer.echo("no params.yaml here: run from the project root or pass --raw-dir", err=True)
-            raise typer.Exit(2)
+            raise UserError(f"no params.yaml in {Path.cwd()}: run in the project root or pass --raw-dir",
+                            exit_code=2)
         raw_dir = Path(io.load_params()["data"]["raw_dir"])
-    try:
-        added = _add(src, raw_dir, participant_id=participant_id)
-    except RawDataError as err:
-        typer.echo(str(err), err=True)
-        raise typer.Exit(1)
+    added = _add(src, raw_dir, participant_id=participant_id)  # a refusal: RawDataError, one line per problem
     typer.echo(f"added participant {added.participant}: {added.trials} trials from {src} -> {added.folder}")
     for line in describe_status(dvc_status(find_repo())):
         typer.echo(line)

@@ -66,10 +66,11 @@ def next_free_id(raw_dir: str | os.PathLike) -> str:
 class ParticipantConflict(RawDataError):
     """The raw folder already holds this participant: its id is taken, or its trials are there under another id.
 
-    Raised only when the source itself is valid; its message is one line (the CLI prints it and exits 1)."""
+    Raised only when the source itself is valid. Its message is one line, the conflicts joined by ``"; "``; the CLI
+    prints one ``error:`` line per conflict, as for any :class:`RawDataError`, and exits 1."""
 
     def __init__(self, problems: list[Problem], raw_dir: Path) -> None:
-        super().__init__(problems)
+        super().__init__(problems, summary=f"conflict(s) with {raw_dir}; nothing was copied to {raw_dir}")
         self.line = "; ".join(str(p) for p in self.problems) + f"; nothing was copied to {raw_dir}"
 
     def __str__(self) -> str:

@@ -109,7 +109,7 @@ def test_import_pickles_of_a_folder_without_pickles_is_one_line(tmp_path):
     _one_line(result, 1, str(tmp_path / "nowhere"), "no pickle files: expected *.pkl trial files")
 
 
-def test_several_problems_are_a_line_each_and_a_summary(tmp_path):
+def test_several_problems_are_an_error_line_each_and_a_count(tmp_path):
     src = tmp_path / "release"
     src.mkdir()
     for name in ("a.pkl", "b.pkl"):
@@ -118,8 +118,9 @@ def test_several_problems_are_a_line_each_and_a_summary(tmp_path):
     assert result.exit_code == 1 and "Traceback" not in result.output
     lines = result.stderr.splitlines()
     assert len(lines) == 3
-    assert lines[0].startswith(f"{src / 'a.pkl'}: not a loadable") and lines[1].startswith(f"{src / 'b.pkl'}: ")
-    assert lines[2] == "error: 2 problem(s) importing pickles; nothing was written"
+    assert lines[0].startswith(f"error: {src / 'a.pkl'}: not a loadable")
+    assert lines[1].startswith(f"error: {src / 'b.pkl'}: ")
+    assert lines[2] == "2 problem(s) importing pickles; nothing was written"
 
 
 @pytest.mark.parametrize("command", ["describe", "translate"])

@@ -121,6 +121,30 @@ def test_cli_reports_every_problem_together_and_exits_1(raw, src):
     assert tree_hash(raw) == before
 
 
+def test_cli_gives_each_problem_its_own_error_line(raw, src):
+    """Two distinct problems (a misspelt column, a misspelt modifier): two ``error:`` lines, then their count."""
+    _bad_column(src, raw)
+    _bad_word(src, raw)
+    before, siblings = tree_hash(raw), sorted(raw.parent.iterdir())
+    result = CliRunner().invoke(app, ["add-participant", str(src), "--raw-dir", str(raw)])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    *errors, count = result.stderr.splitlines()
+    assert len(errors) == 2 and all(line.startswith(f"error: {src}{os.sep}") for line in errors), errors
+    assert {("unexpected column 'fq'" in line, "found 'quikly'" in line) for line in errors} == {(True, False),
+                                                                                                 (False, True)}
+    assert count == f"2 problem(s) in {src}; nothing was copied to {raw}"
+    assert result.stdout == ""
+    assert tree_hash(raw) == before and sorted(raw.parent.iterdir()) == siblings
+
+
+def test_cli_without_params_yaml_or_raw_dir_is_an_error_line(src, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(app, ["add-participant", str(src)])
+    assert result.exit_code == 2
+    assert result.stderr.splitlines() == [f"error: no params.yaml in {tmp_path}: run in the project root or pass "
+                                          "--raw-dir"]
+
+
 def test_validates_the_staged_copy_so_a_file_changed_during_the_copy_is_refused(raw, src, monkeypatch):
     copy_into = participants._copy_into
 
@@ -160,11 +184,11 @@ def _cli(*args: str, cwd: Path) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.parametrize("ids, refusal", [
-    (("p07", "p08"), "duplicates participant '{winner}': 84 of its 84 valid trials are identical"),
-    (("p07", "p07"), "participant 'p07' exists in"),
+@pytest.mark.parametrize("ids, refusals", [
+    (("p07", "p08"), ["duplicates participant '{winner}': 84 of its 84 valid trials are identical"]),
+    (("p07", "p07"), ["participant 'p07' exists in", "duplicates participant '{winner}': 84 of its 84"]),
 ])
-def test_concurrent_runs_one_succeeds_the_other_is_refused_in_one_line(raw, src, tmp_path, ids, refusal):
+def test_concurrent_runs_one_succeeds_the_other_is_refused_a_line_per_conflict(raw, src, tmp_path, ids, refusals):
     runs = [_cli("add-participant", str(src), "--raw-dir", str(raw), "--id", i, cwd=tmp_path) for i in ids]
     done = [(run.wait(timeout=120), *run.communicate()) for run in runs]
     assert sorted(rc for rc, _, _ in done) == [0, 1], done
@@ -172,7 +196,10 @@ def test_concurrent_runs_one_succeeds_the_other_is_refused_in_one_line(raw, src,
     (_, _, lost), = [d for d in done if d[0] == 1]
     winner = won.split()[2].rstrip(":")  # "added participant p07: 84 trials ..."
     lines = lost.strip().splitlines()
-    assert len(lines) == 1 and refusal.format(winner=winner) in lines[0] and "nothing was copied" in lines[0], lost
+    errors = lines if len(refusals) == 1 else lines[:-1]  # several conflicts: their count last
+    assert len(errors) == len(refusals) and all(line.startswith("error: ") for line in errors), lost
+    assert all(r.format(winner=winner) in line for r, line in zip(refusals, errors)), lost
+    assert "nothing was copied" in lines[-1], lost
     assert sorted(p.name for p in raw.iterdir()) == ["p00", "p01", winner]
     assert all((raw / winner / n).read_bytes() == (src / n).read_bytes() for n in ("trials.csv", "forces.csv"))
 

@@ -27,12 +27,15 @@ ISSUE_COLUMNS: tuple[str, ...] = ("participant", "procedure", "trial", "file", "
 
 
 class RawDataError(Exception):
-    """Raw data that does not meet the contract; ``problems`` holds every finding of the pass. ``skippable``: whether
-    ``data.on_invalid: skip`` would get past them (not for files that differ from the manifest)."""
+    """Raw data that does not meet the contract; ``problems`` holds every finding of the pass. ``summary`` follows
+    their count in the message's first line (``"problem(s) in x.csv; nothing was written"``: what the problems are
+    in, then, after ``"; "``, what was done about them). ``skippable``: whether ``data.on_invalid: skip`` would get
+    past them (not for files that differ from the manifest)."""
 
     def __init__(self, problems: list[Problem], *, summary: str = "problem(s) in the raw data",
                  skippable: bool = True) -> None:
         self.problems = list(problems)
+        self.summary = summary
         self.skippable = skippable
         lines = [f"{len(self.problems)} {summary}:"] + [str(p) for p in self.problems]
         super().__init__("\n".join(lines))
