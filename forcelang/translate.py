@@ -126,15 +126,26 @@ class ForceLanguage:
         ``params``: a dict or a params.yaml path; default the ``params.yaml`` beside ``models_dir`` (the project
         root). ``reference_scale`` (N) maps predictions to newtons; default the median scale in that project's
         ``paths.norm_stats``.
+
+        Without a trained model in ``models_dir/model``: ``FileNotFoundError`` naming the stage that trains it when
+        ``params`` declares the model (``models: binary`` -> ``train_b@<model>``, ``sbert`` -> ``train_s``), else
+        :class:`~forcelang.io.InputError` listing the declared ones (no stage would train it).
         """
         models_dir = Path(models_dir)
         root = models_dir.resolve().parent
         folder = models_dir / model
+        source = "params.yaml"
         if params is None or isinstance(params, (str, os.PathLike)):
-            params = io.load_params(params or root / "params.yaml")
+            source = str(params or root / "params.yaml")
+            params = io.load_params(source)
         if not (folder / "config.json").is_file():
-            stage = "train_s" if model in (params.get("models") or {}).get("sbert", {}) else "train_b"
-            raise FileNotFoundError(f"{folder}: no trained model; run `dvc repro {stage}@{model}` first "
+            stages = {name: "train_s" if section == "sbert" else "train_b"
+                      for section, names in (params.get("models") or {}).items() for name in names or {}}
+            if model not in stages:
+                raise io.InputError(f"{model} is not a model {source} declares (declared: "
+                                    f"{', '.join(stages) or 'none'}); declare it under models: binary or "
+                                    "models: sbert, or pick a declared one")
+            raise FileNotFoundError(f"{folder}: no trained model; run `dvc repro {stages[model]}@{model}` first "
                                     f"(or pass --models-dir)")
         translator = load_model(folder)
         if reference_scale is None:

@@ -123,13 +123,29 @@ def test_several_problems_are_an_error_line_each_and_a_count(tmp_path):
     assert lines[2] == "2 problem(s) importing pickles; nothing was written"
 
 
-@pytest.mark.parametrize("command", ["describe", "translate"])
-def test_an_unknown_model_is_one_line_naming_it_and_the_fix(project, tmp_path, command):
+def _model_run(project: Path, tmp_path: Path, command: str, model: str):
     recording = tmp_path / "push.csv"
     recording.write_text("t,fx,fy,fz\n0,1,0,0\n0.1,1,0,0\n", encoding="utf-8")
     subject = str(recording) if command == "describe" else "move left"
-    result = _run(command, subject, "--model", "NOPE", "--models-dir", str(project / "models"))
-    _one_line(result, 1, str(project / "models" / "NOPE"), "no trained model", "dvc repro train_b@NOPE")
+    return _run(command, subject, "--model", model, "--models-dir", str(project / "models"))
+
+
+@pytest.mark.parametrize("command", ["describe", "translate"])
+@pytest.mark.parametrize("model, stage", [("DAE_B", "train_b"), ("DMLP_S", "train_s")])
+def test_a_declared_model_not_trained_yet_is_one_line_naming_its_stage(project, tmp_path, command, model, stage):
+    line = _one_line(_model_run(project, tmp_path, command, model), 1, str(project / "models" / model),
+                     "no trained model", f"dvc repro {stage}@{model}")
+    assert line.startswith("error: ")
+
+
+@pytest.mark.parametrize("command", ["describe", "translate"])
+def test_a_model_params_yaml_does_not_declare_is_one_line_listing_the_declared(project, tmp_path, command):
+    models = yaml.safe_load((project / "params.yaml").read_text(encoding="utf-8"))["models"]
+    declared = ", ".join(name for section in ("binary", "sbert") for name in models[section])  # SVM_KNN, ..., DAE_S
+    line = _one_line(_model_run(project, tmp_path, command, "DAE_X"), 1)
+    assert line == (f"error: DAE_X is not a model {project / 'params.yaml'} declares (declared: {declared}); "
+                    "declare it under models: binary or models: sbert, or pick a declared one")
+    assert "dvc repro" not in line
 
 
 @pytest.mark.parametrize("command", ["describe", "translate"])
