@@ -232,10 +232,9 @@ def load_language(model: str, models_dir: Optional[Path]):
         return ForceLanguage.load(models_dir or project_models_dir(), model)
     if models_dir is not None:
         raise UserError(f"--models-dir is for a model name, not the MLflow URI {model}", exit_code=2)
-    from mlflow.exceptions import MlflowException
-
-    from forcelang.mlflow_model import load_language as from_mlflow
+    from forcelang.mlflow_model import load_language as from_mlflow  # first: it configures mlflow before its import
     from forcelang.tracking import tracking_uri
+    from mlflow.exceptions import MlflowException
     try:
         return from_mlflow(model, tracking_uri=tracking_uri())
     except MlflowException as err:

@@ -44,7 +44,13 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
-import mlflow.pyfunc
+# MLflow draws a "Downloading artifacts" bar for every download of a few small files: logging a model (log_model
+# loads it back to check the input example) and loading one (runs:/ and remote URIs). Those bars are noise in the
+# train stages' logs and in translate / describe output, so they are off unless the user's environment turns them on.
+# Set before mlflow is imported, and here because every logging and loading of a translator goes through this module.
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+import mlflow.pyfunc  # noqa: E402
 import numpy as np
 import pandas as pd
 

@@ -127,6 +127,32 @@ def test_the_model_digest_follows_the_files_and_the_settings(tmp_path):
     assert mlflow_model.folder_digest(tmp_path, {"reference_scale": 1.0}) != first
 
 
+def test_logging_and_loading_a_translator_draws_no_download_bars(language, tmp_path, capfd):
+    """MLflow's "Downloading artifacts" bars stay out of a train stage's log (log_model loads the model back) and of
+    ``forcelang describe --model runs:/...`` (which downloads it), with no MLflow setting in the environment."""
+    import mlflow
+    from forcelang.models import save_model
+
+    save_model(language.translator, tmp_path / "SVM_KNN")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with mlflow_model._store(uri):  # the process's MLflow URIs are put back afterwards
+        experiment = mlflow.create_experiment("bars", (tmp_path / "mlartifacts").as_uri())
+        with mlflow.start_run(experiment_id=experiment) as run:
+            mlflow_model.log_translator(mlflow, run_id=run.info.run_id, model="SVM_KNN", folder=tmp_path / "SVM_KNN",
+                                        params=language.params, reference_scale=2.0, register=False)
+    assert "Downloading artifacts" not in capfd.readouterr().err
+
+    push = ramp_recording(np.array([0.0, 3.0, 0.0]))
+    push.to_csv(tmp_path / "push.csv", index=False)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")} | {"MLFLOW_TRACKING_URI": uri}
+    done = subprocess.run([str(VENV_BIN / "forcelang"), "describe", "push.csv", "--model",
+                           f"runs:/{run.info.run_id}/SVM_KNN"], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    modifier, direction = language.describe(push["t"], push[["fx", "fy", "fz"]])
+    assert done.stdout.startswith(f"push.csv: {phrase_label(modifier, direction)}"), done.stdout
+    assert "Downloading artifacts" not in done.stderr, done.stderr[-3000:]
+
+
 # ------------------------------------------------------------------------------------------------ end to end
 
 
