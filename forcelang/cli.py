@@ -16,6 +16,7 @@ none. So help texts and command docstrings are plain text, not reST: click print
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -225,20 +226,34 @@ MODEL_HELP = ("A model name under --models-dir, or an MLflow model URI: models:/
 
 
 def load_language(model: str, models_dir: Optional[Path]):
-    """The :class:`ForceLanguage` ``--model`` names: a folder of ``--models-dir`` or an MLflow model URI."""
+    """The :class:`ForceLanguage` ``--model`` names: a folder of ``--models-dir`` or an MLflow model URI, read from
+    the store :func:`forcelang.tracking.tracking_uri` names, which must exist."""
     from forcelang.translate import ForceLanguage
 
     if not model.startswith(("models:/", "runs:/")) and "://" not in model:  # a model name (mlflow stays unimported)
         return ForceLanguage.load(models_dir or project_models_dir(), model)
     if models_dir is not None:
         raise UserError(f"--models-dir is for a model name, not the MLflow URI {model}", exit_code=2)
+    from forcelang.tracking import find_repo_root, sqlite_file, tracking_uri
+
+    # Before MLflow is touched: it would create ./mlflow.db outside a project, or any missing SQLite store, to read.
+    given = bool(os.environ.get("MLFLOW_TRACKING_URI"))
+    if not given and find_repo_root() is None:
+        raise UserError(f"no forcelang project here (no dvc.yaml in {Path.cwd()} or above) and MLFLOW_TRACKING_URI "
+                        f"is not set: run in the project, or set MLFLOW_TRACKING_URI to the store holding {model}")
+    uri = tracking_uri()
+    store = sqlite_file(uri)
+    if store is not None and not store.is_file():
+        where = "MLFLOW_TRACKING_URI's" if given else "the project's"
+        raise UserError(f"{model}: {where} MLflow store {store.absolute()} does not exist; `dvc repro` with "
+                        "tracking on creates it and registers forcelang-<MODEL>")
     from forcelang.mlflow_model import load_language as from_mlflow  # first: it configures mlflow before its import
-    from forcelang.tracking import tracking_uri
     from mlflow.exceptions import MlflowException
+
     try:
-        return from_mlflow(model, tracking_uri=tracking_uri())
+        return from_mlflow(model, tracking_uri=uri)
     except MlflowException as err:
-        raise UserError(f"{model}: {err.message} (store {tracking_uri()}; `dvc repro` with tracking on registers "
+        raise UserError(f"{model}: {err.message} (store {uri}; `dvc repro` with tracking on registers "
                         "forcelang-<MODEL>)") from None
 
 

@@ -77,18 +77,35 @@ def _sigterm_raises() -> Iterator[None]:
             signal.signal(signal.SIGTERM, previous)
 
 
-def repo_root(start: Path | None = None) -> Path:
-    """``DVC_ROOT`` (DVC sets it for every stage) or the nearest folder at or above ``start`` (default: the working
-    directory) holding ``dvc.yaml`` or ``.dvc``; inside ``.dvc/tmp/exps/`` (an experiment's copy) the repository."""
+def find_repo_root(start: Path | None = None) -> Path | None:
+    """The project :func:`repo_root` names, or None when no folder at or above the start holds ``dvc.yaml`` or
+    ``.dvc`` (outside a project, where a store would land in whatever folder the command runs in)."""
     start = Path(os.environ.get("DVC_ROOT") or start or Path.cwd()).resolve()
-    root = next((f for f in (start, *start.parents) if (f / "dvc.yaml").is_file() or (f / ".dvc").is_dir()), start)
+    root = next((f for f in (start, *start.parents) if (f / "dvc.yaml").is_file() or (f / ".dvc").is_dir()), None)
+    if root is None:
+        return None
     tmp = next((i for i in range(len(root.parts) - 2) if root.parts[i : i + 3] == (".dvc", "tmp", "exps")), None)
     return root if tmp is None else Path(*root.parts[:tmp])
+
+
+def repo_root(start: Path | None = None) -> Path:
+    """``DVC_ROOT`` (DVC sets it for every stage) or the nearest folder at or above ``start`` (default: the working
+    directory) holding ``dvc.yaml`` or ``.dvc``; inside ``.dvc/tmp/exps/`` (an experiment's copy) the repository;
+    ``start`` itself when there is none."""
+    return find_repo_root(start) or Path(os.environ.get("DVC_ROOT") or start or Path.cwd()).resolve()
 
 
 def tracking_uri() -> str:
     """``MLFLOW_TRACKING_URI`` when set, else ``sqlite:///<repo>/mlflow.db`` (artifacts in ``<repo>/mlartifacts/``)."""
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{repo_root() / STORE_FILE}?timeout={SQLITE_TIMEOUT_S}"
+
+
+def sqlite_file(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` tracking URI (relative to the working directory unless absolute), None
+    for any other store. MLflow creates a missing one on first use, even for a read."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    return Path(uri.removeprefix("sqlite:///").split("?")[0])
 
 
 def flatten_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
@@ -313,7 +330,7 @@ def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any],
     uri = tracking_uri()
     mlflow.set_tracking_uri(uri)
     if mlflow.get_experiment_by_name(experiment) is None and uri.startswith("sqlite:///"):  # else the server decides
-        db_folder = Path(uri.removeprefix("sqlite:///").split("?")[0]).parent
+        db_folder = sqlite_file(uri).parent
         mlflow.create_experiment(experiment, (db_folder / ARTIFACTS_DIR / re.sub(r"\W", "_", experiment)).as_uri())
     mlflow.set_experiment(experiment)
     _end_orphans(mlflow)

@@ -155,6 +155,42 @@ def test_no_params_yaml_here_is_a_one_line_usage_error(tmp_path, monkeypatch, co
     _one_line(result, 2, "no params.yaml in", str(tmp_path), "pass --models-dir")
 
 
+URI = "models:/forcelang-DAE_S/latest"
+
+
+@pytest.fixture
+def no_store_settings(monkeypatch):
+    for name in ("MLFLOW_TRACKING_URI", "MLFLOW_REGISTRY_URI", "DVC_ROOT"):
+        monkeypatch.delenv(name, raising=False)
+
+
+@pytest.mark.parametrize("command", ["describe", "translate"])
+def test_a_model_uri_outside_a_project_is_one_line_and_writes_nothing(tmp_path, monkeypatch, no_store_settings,
+                                                                     command):
+    monkeypatch.chdir(tmp_path)
+    result = _run(command, "push.csv" if command == "describe" else "move left", "--model", URI)
+    _one_line(result, 1, "error: no forcelang project here", f"no dvc.yaml in {tmp_path} or above",
+              "MLFLOW_TRACKING_URI is not set")
+    assert list(tmp_path.iterdir()) == []  # no mlflow.db, no translations/
+
+
+@pytest.mark.parametrize("setting", ["project", "MLFLOW_TRACKING_URI"])
+def test_a_model_uri_of_a_store_that_does_not_exist_is_one_line_and_creates_none(tmp_path, monkeypatch,
+                                                                                 no_store_settings, setting):
+    monkeypatch.chdir(tmp_path)
+    if setting == "project":
+        (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+        store = tmp_path / "mlflow.db"
+    else:
+        store = tmp_path / "elsewhere" / "store.db"
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store}")
+    before = sorted(tmp_path.rglob("*"))
+    line = _one_line(_run("translate", "move left", "--model", URI), 1, f"error: {URI}: ", f"store {store} does not "
+                     "exist", "dvc repro")
+    assert ("MLFLOW_TRACKING_URI's" in line) == (setting == "MLFLOW_TRACKING_URI")
+    assert sorted(tmp_path.rglob("*")) == before
+
+
 def test_validate_of_a_missing_folder_names_it(tmp_path):
     result = _run("validate", str(tmp_path / "absent"))
     assert result.exit_code == 1 and "Traceback" not in result.output

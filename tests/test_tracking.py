@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from forcelang import tracking
-from forcelang.tracking import repo_root, select_params, stage_run
+from forcelang.tracking import find_repo_root, repo_root, select_params, sqlite_file, stage_run
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -145,6 +145,18 @@ def test_repo_root_resolves_dvc_temp_experiment_folder_to_the_repo(tmp_path, mon
     assert tracking.tracking_uri() == f"sqlite:///{repo.resolve() / 'mlflow.db'}?timeout={tracking.SQLITE_TIMEOUT_S}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://team-server:5000")
     assert tracking.tracking_uri() == "http://team-server:5000"
+
+
+def test_outside_a_project_there_is_no_repo_root_to_find(tmp_path, monkeypatch):
+    monkeypatch.delenv("DVC_ROOT", raising=False)
+    assert find_repo_root(tmp_path) is None
+    assert repo_root(tmp_path) == tmp_path.resolve()  # where a stage run by hand puts its store
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    (tmp_path / "sub").mkdir()
+    assert find_repo_root(tmp_path / "sub") == tmp_path.resolve()
+    assert sqlite_file(f"sqlite:///{tmp_path / 'mlflow.db'}?timeout=30") == tmp_path / "mlflow.db"
+    assert sqlite_file("sqlite:///mlflow.db") == Path("mlflow.db")
+    assert sqlite_file("http://team-server:5000") is None
 
 
 def test_select_params_flattens_the_stage_sections_to_dotted_keys():
