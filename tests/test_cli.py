@@ -1,8 +1,9 @@
-"""The ``forcelang`` command's error handling: a user error is one line per problem on stderr (what, where, what to
-do) and exit code 1, a usage error exit code 2, and only a bug a traceback, a plain one.
+"""The ``forcelang`` command's help and error handling: every command's help reads as click's plain help does; a
+user error is one ``error:`` line per problem on stderr (what, where, what to do) and exit code 1, a usage error
+exit code 2, and only a bug a traceback, a plain one.
 
 Each command is driven with bad input through typer's CliRunner; describe of a bad CSV with a trained model is in
-``tests/test_translate.py``."""
+``tests/test_translate.py``, add-participant's refusals in ``tests/test_participants.py``."""
 
 from __future__ import annotations
 
