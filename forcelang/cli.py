@@ -225,18 +225,11 @@ MODEL_HELP = ("A model name under --models-dir, or an MLflow model URI: models:/
               "store MLFLOW_TRACKING_URI names, else the project's.")
 
 
-def load_language(model: str, models_dir: Optional[Path]):
-    """The :class:`ForceLanguage` ``--model`` names: a folder of ``--models-dir`` or an MLflow model URI, read from
-    the store :func:`forcelang.tracking.tracking_uri` names, which must exist."""
-    from forcelang.translate import ForceLanguage
-
-    if not model.startswith(("models:/", "runs:/")) and "://" not in model:  # a model name (mlflow stays unimported)
-        return ForceLanguage.load(models_dir or project_models_dir(), model)
-    if models_dir is not None:
-        raise UserError(f"--models-dir is for a model name, not the MLflow URI {model}", exit_code=2)
+def existing_store(model: str) -> str:
+    """The tracking URI that ``model`` (an MLflow model URI) is read from, checked before MLflow is touched: MLflow
+    would create ``./mlflow.db`` outside a project, or any missing SQLite store, just to read from it."""
     from forcelang.tracking import find_repo_root, sqlite_file, tracking_uri
 
-    # Before MLflow is touched: it would create ./mlflow.db outside a project, or any missing SQLite store, to read.
     given = bool(os.environ.get("MLFLOW_TRACKING_URI"))
     if not given and find_repo_root() is None:
         raise UserError(f"no forcelang project here (no dvc.yaml in {Path.cwd()} or above) and MLFLOW_TRACKING_URI "
@@ -247,6 +240,19 @@ def load_language(model: str, models_dir: Optional[Path]):
         where = "MLFLOW_TRACKING_URI's" if given else "the project's"
         raise UserError(f"{model}: {where} MLflow store {store.absolute()} does not exist; `dvc repro` with "
                         "tracking on creates it and registers forcelang-<MODEL>")
+    return uri
+
+
+def load_language(model: str, models_dir: Optional[Path]):
+    """The :class:`ForceLanguage` ``--model`` names: a folder of ``--models-dir`` or an MLflow model URI, read from
+    the store :func:`forcelang.tracking.tracking_uri` names, which must exist."""
+    from forcelang.translate import ForceLanguage
+
+    if not model.startswith(("models:/", "runs:/")) and "://" not in model:  # a model name (mlflow stays unimported)
+        return ForceLanguage.load(models_dir or project_models_dir(), model)
+    if models_dir is not None:
+        raise UserError(f"--models-dir is for a model name, not the MLflow URI {model}", exit_code=2)
+    uri = existing_store(model)
     from forcelang.mlflow_model import load_language as from_mlflow  # first: it configures mlflow before its import
     from mlflow.exceptions import MlflowException
 
@@ -366,35 +372,31 @@ def exp_args(
     typer.echo(" ".join(flags("", values)))
 
 
-@app.command()
+@app.command(cls=_Command)
 def serve(
     model: str = typer.Argument("DAE_S", help="A model name, served as models:/forcelang-MODEL@paper, or an MLflow "
-                                              "model URI (models:/forcelang-DAE_S/3, runs:/<run id>/DAE_S)."),
-    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
-    port: int = typer.Option(5001, "--port", "-p", help="Port to listen on."),
+                                              "model URI (models:/forcelang-DAE_S/3, runs:/RUN_ID/DAE_S)."),
+    host: str = typer.Option("127.0.0.1", "--host", metavar="TEXT", help="Address to listen on."),
+    port: int = typer.Option(5001, "--port", "-p", metavar="INTEGER", help="Port to listen on."),
 ) -> None:
-    """Serve a registered translator over HTTP (POST /invocations) with `mlflow models serve`, in this environment:
-    the project's MLflow store unless MLFLOW_TRACKING_URI is set (docs/serving.md)."""
-    import os
+    """Serve a registered translator over HTTP.
+
+    Runs mlflow models serve in forcelang's own environment (POST /invocations), on the project's MLflow store
+    unless MLFLOW_TRACKING_URI names another (docs/serving.md)."""
     import shutil
 
-    from forcelang.tracking import tracking_uri
-
     uri = model if model.startswith(("models:/", "runs:/")) or "://" in model else f"models:/forcelang-{model}@paper"
-    store = tracking_uri()
-    if store.startswith("sqlite:///") and not Path(store.removeprefix("sqlite:///").split("?")[0]).is_file():
-        raise UserError(f"no MLflow store at {store.removeprefix('sqlite:///').split('?')[0]}: run `dvc repro` in the "
-                        "project (tracking on) to register the translators, or set MLFLOW_TRACKING_URI")
-    # mlflow models serve starts uvicorn by name: this environment's scripts come first on PATH, so the server runs
+    store = existing_store(uri)
+    # mlflow models serve starts uvicorn by name: this environment's scripts go first on PATH, so the server runs
     # here whether or not the caller put .venv/bin on PATH.
     here = str(Path(sys.executable).parent)
     env = {**os.environ, "MLFLOW_TRACKING_URI": store, "PATH": os.pathsep.join([here, os.environ.get("PATH", "")])}
     mlflow = shutil.which("mlflow", path=env["PATH"])
     if mlflow is None:
         raise UserError(f"no `mlflow` command in {here} or on PATH: install forcelang's requirements (make install)")
-    argv = [mlflow, "models", "serve", "-m", uri, "--env-manager", "local", "--host", host, "-p", str(port)]
-    typer.echo(f"serving {uri} from {store} on http://{host}:{port}/invocations", err=True)
-    os.execve(mlflow, argv, env)
+    typer.echo(f"serving {uri} on http://{host}:{port}/invocations", err=True)
+    os.execve(mlflow, [mlflow, "models", "serve", "-m", uri, "--env-manager", "local", "--host", host,
+                       "-p", str(port)], env)
 
 
 def main(argv: Optional[List[str]] = None) -> None:
