@@ -377,7 +377,8 @@ def serve(
     model: str = typer.Argument("DAE_S", help="A model name, served as models:/forcelang-MODEL@paper, or an MLflow "
                                               "model URI (models:/forcelang-DAE_S/3, runs:/RUN_ID/DAE_S)."),
     host: str = typer.Option("127.0.0.1", "--host", metavar="TEXT", help="Address to listen on."),
-    port: int = typer.Option(5001, "--port", "-p", metavar="INTEGER", help="Port to listen on."),
+    port: int = typer.Option(5001, "--port", "-p", metavar="INTEGER", envvar="FORCELANG_SERVE_PORT",
+                             help="Port to listen on (or FORCELANG_SERVE_PORT)."),
 ) -> None:
     """Serve a registered translator over HTTP.
 

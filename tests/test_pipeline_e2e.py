@@ -8,10 +8,13 @@ section), so every stage derives its dimensions and its model list from the para
 
 from __future__ import annotations
 
+import csv
 import json
 import re
 import subprocess
 import sys
+import time
+from io import StringIO
 from pathlib import Path
 
 import pandas as pd
@@ -167,3 +170,35 @@ def test_dae_s_change_reruns_only_dae_s_and_logs_them_to_mlflow(project):
     assert train.data.tags["forcelang.model_uri"].startswith("models:/m-")
     assert client.get_model_version("forcelang-DAE_S", train.data.tags["forcelang.model_version"]).run_id == \
         train.info.run_id
+
+
+def test_a_queued_experiment_after_the_committed_baseline_runs_only_the_stages_it_touches(project):
+    """The README's loop: commit the run as the baseline, queue an experiment, run the queue. The experiment runs
+    in a copy of the project and restores every stage its change leaves alone from DVC's run-cache (no output is
+    `persist` or an uncached plain output); `dvc exp show` and `dvc metrics diff` compare it with the baseline."""
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "add", "-A"], cwd=project, check=True, capture_output=True)
+    subprocess.run([*git, "commit", "-qm", "Baseline run"], cwd=project, check=True, capture_output=True)
+    assert json.loads(sh("dvc", "status", "--json", cwd=project)) == {}
+
+    sh("dvc", "exp", "run", "--queue", "-n", "lr-0.003", "-S", "DMLP_B.lr=0.003", cwd=project)
+    sh("dvc", "queue", "start", cwd=project)
+    deadline = time.monotonic() + 900
+    while re.search(r"\b(Queued|Running)\b", sh("dvc", "queue", "status", cwd=project)):
+        assert time.monotonic() < deadline, "the queued experiment did not finish within 15 min"
+        time.sleep(3)
+    assert "Success" in sh("dvc", "queue", "status", cwd=project)
+    dmlp_b = {f"evaluate_b@{s}-DMLP_B" for s in SETTINGS} | {"train_b@DMLP_B"}
+    assert stages_run(sh("dvc", "queue", "logs", "lr-0.003", cwd=project)) == dmlp_b | {"roundtrip", "report"}
+
+    shown = list(csv.DictReader(StringIO(sh("dvc", "exp", "show", "--csv", cwd=project))))
+    rows = {row["Experiment"] or row["rev"]: row for row in shown}
+    column = "in_distribution.DMLP_B.FPAcc.mean"
+    assert float(rows["main"][column]) == pytest.approx(  # the baseline's value, not `!`
+        json.loads((project / "reports" / "metrics.json").read_text())["in_distribution"]["DMLP_B"]["FPAcc"]["mean"])
+    assert float(rows["lr-0.003"][column]) != float(rows["main"][column])
+    diff = sh("dvc", "metrics", "diff", "HEAD", "lr-0.003", "--json", cwd=project)
+    changed = json.loads(diff)["reports/metrics.json"]
+    assert column in changed and not any(".DAE_S." in key for key in changed)  # only DMLP_B's metrics moved
+    assert (project / "params.yaml").read_text() == subprocess.run(
+        ["git", "show", "HEAD:params.yaml"], cwd=project, capture_output=True, text=True, check=True).stdout
