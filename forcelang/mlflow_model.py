@@ -11,6 +11,9 @@ Where it sits: at the end of ``train_{b,s}@MODEL -> models/<MODEL>/``, beside :c
 - ``artifacts/encoder/`` when ``tracking.model_encoder`` is ``bundle``: the sentence-transformers folder itself;
 - the model's code as a *model from code* (:mod:`forcelang.mlflow_model_code`, no pickled Python object).
 
+Its MLmodel names no path of the machine that logged it (:class:`_PortablePyfunc`), and its requirements pin
+versions PyPI holds (:func:`requirements`).
+
 ``predict`` takes a DataFrame of one of two kinds (the signature declares both, every column optional):
 
 - a ``text`` column: phrase -> force, mapped as the recorded ``translate.method`` says (:mod:`forcelang.mapping`).
@@ -193,13 +196,16 @@ def input_example() -> pd.DataFrame:
 
 
 def requirements() -> list[str]:
-    """``name==version`` of :data:`REQUIREMENTS` as installed here."""
+    """``name==version`` of :data:`REQUIREMENTS` as installed here, each version without its local label
+    (``torch==2.13.0``, not ``2.13.0+cpu``): a local label names a build of one index (PyTorch's CPU wheels), which
+    PyPI does not hold, so ``mlflow models serve --env-manager virtualenv`` could not install the pin."""
     pins = []
     for dist in REQUIREMENTS:
         try:
-            pins.append(f"{dist}=={importlib.metadata.version(dist)}")
+            version = importlib.metadata.version(dist)
         except importlib.metadata.PackageNotFoundError:
             continue
+        pins.append(f"{dist}=={version.split('+', 1)[0]}")
     return pins
 
 
@@ -247,7 +253,8 @@ def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params
         info = _log_model(mlflow, name=model, python_model=str(CODE_FILE), artifacts=artifacts,
                           signature=signature(), input_example=input_example(), pip_requirements=requirements(),
                           metadata={"forcelang_model": model, "digest": digest,
-                                    "translate_method": method_of(params["translate"])})
+                                    "translate_method": method_of(params["translate"])},
+                          tags=_source_tag())
     if not register:
         return {"model_uri": info.model_uri, "version": None}
     name = registered_name(model)
@@ -263,15 +270,40 @@ def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params
 
 
 def _log_model(mlflow: Any, **kwargs: Any) -> Any:
-    """``mlflow.pyfunc.log_model`` without writing bytecode: validating the input example imports the code file from
-    the model's own folder, which would leave a ``__pycache__/`` in the logged model."""
+    """``mlflow.pyfunc.log_model`` (the same ``Model.log`` call) with :class:`_PortablePyfunc` as the flavor, and
+    without writing bytecode: validating the input example imports the code file from the model's own folder, which
+    would leave a ``__pycache__/`` in the logged model."""
     import sys
+
+    from mlflow.models import Model
 
     before, sys.dont_write_bytecode = sys.dont_write_bytecode, True
     try:
-        return mlflow.pyfunc.log_model(**kwargs)
+        return Model.log(artifact_path=None, flavor=_PortablePyfunc, flavor_name="pyfunc.ModelFromCode", **kwargs)
     finally:
         sys.dont_write_bytecode = before
+
+
+class _PortablePyfunc:
+    """``mlflow.pyfunc`` as a flavor for ``Model.log`` whose MLmodel names no path of the machine that logged it.
+
+    ``mlflow.pyfunc.save_model`` records the code file as ``Path(python_model).resolve()`` (``model_code_path``) and
+    each artifact's source as given (``artifacts.<name>.uri``: the model folder, a temporary settings file, the
+    encoder folder). Loading reads neither: MLflow's model-from-code loader joins the model's own folder with the
+    *file name* of ``model_code_path``, and each artifact with its ``path`` inside the model. So the MLmodel records
+    the file name and, as each artifact's ``uri``, its path inside the model; ``Model.log`` then loads the model
+    from these files to validate the input example, before anything is uploaded."""
+
+    @staticmethod
+    def save_model(path: str, mlflow_model: Any, **kwargs: Any) -> None:
+        from mlflow.models.model import MLMODEL_FILE_NAME, MODEL_CODE_PATH
+
+        mlflow.pyfunc.save_model(path=path, mlflow_model=mlflow_model, **kwargs)
+        flavor = mlflow_model.flavors[mlflow.pyfunc.FLAVOR_NAME]
+        flavor[MODEL_CODE_PATH] = os.path.basename(flavor[MODEL_CODE_PATH])
+        for artifact in (flavor.get("artifacts") or {}).values():
+            artifact["uri"] = artifact["path"]
+        mlflow_model.save(os.path.join(path, MLMODEL_FILE_NAME))
 
 
 def _newest_version(client: Any, name: str) -> Any:
@@ -282,6 +314,22 @@ def _newest_version(client: Any, name: str) -> Any:
     except MlflowException:
         return None
     return versions[0] if versions else None
+
+
+def _source_tag() -> dict[str, str]:
+    """``mlflow.source.name`` for a logged model: the script that runs (``stages/train.py``) relative to the working
+    directory (a stage's project root) when it lies inside, else its file name. MLflow's own value is the absolute
+    path, which names the machine's folders in the store."""
+    import sys
+
+    script = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
+    if script is None or not script.is_file():
+        return {}
+    try:
+        name = script.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        name = script.name
+    return {"mlflow.source.name": name}
 
 
 # ------------------------------------------------------------------------------------------------ loading
