@@ -14,6 +14,12 @@ Where it sits: at the end of ``train_{b,s}@MODEL -> models/<MODEL>/``, beside :c
 Its MLmodel names no path of the machine that logged it (:class:`_PortablePyfunc`), and its requirements pin
 versions PyPI holds (:func:`requirements`).
 
+Registration (:func:`log_translator`): identical files and settings map to one version of ``forcelang-<MODEL>``;
+each new version is tagged with the params that made it and their key (``forcelang.config_key``), the DVC
+experiment that registered it (``dvc.exp_name``) and a one-line description. Alias ``@paper`` names the version of
+the faithful default on the shipped data, the one a plain pipeline run registers from the committed params
+(:func:`paper_check`); ``/latest`` is whichever version was registered last, an experiment's included.
+
 ``predict`` takes a DataFrame of one of two kinds (the signature declares both, every column optional):
 
 - a ``text`` column: phrase -> force, mapped as the recorded ``translate.method`` says (:mod:`forcelang.mapping`).
@@ -44,6 +50,7 @@ import hashlib
 import importlib.metadata
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
@@ -60,6 +67,12 @@ SETTINGS_FILE = "forcelang.json"
 CODE_FILE = Path(__file__).with_name("mlflow_model_code.py")
 REGISTERED_PREFIX = "forcelang-"
 DIGEST_TAG = "forcelang.model_digest"  # on a model version: the files and settings it was made from
+CONFIG_KEY_TAG = "forcelang.config_key"  # on a model version: <MODEL>-<12 hex> of the params that made it
+EXP_TAG = "dvc.exp_name"  # on a model version registered by a DVC experiment: its name (absent for a pipeline run)
+#: The alias of the version a plain pipeline run registers from the committed params on the shipped data
+#: (:func:`paper_check`): ``models:/forcelang-<MODEL>@paper``, what ``make serve`` serves by default.
+PAPER_ALIAS = "paper"
+PAPER_RAW_DIR = "data/raw"  # the shipped digitized participants, params.yaml's data.raw_dir as committed
 ENCODERS = ("reference", "bundle")
 TEXT_COLUMN, RECORDING_COLUMN = "text", "recording"
 SAMPLE_COLUMNS = ("t", "fx", "fy", "fz")
@@ -70,6 +83,8 @@ REQUIREMENTS = ("forcelang", "mlflow", "numpy", "pandas", "scipy", "torch", "saf
 #: The params a served translator reads (``ForceLanguage``): preprocessing of recordings, the open-vocabulary
 #: mapping and force derivation, the encoder; stored with the model and tagged on its version.
 SERVED_PARAMS = ("preprocess", "translate", "embed")
+#: Beside the model's own section, the params sections that make a registered version (:func:`config_params`).
+CONFIG_SECTIONS = ("binary", "train", "data", *SERVED_PARAMS)
 
 
 def registered_name(model: str) -> str:
@@ -223,14 +238,86 @@ def folder_digest(folder: Path, settings: Mapping[str, Any]) -> str:
     return digest.hexdigest()
 
 
+def config_params(params: Mapping[str, Any], model: str) -> dict[str, Any]:
+    """The params that make model ``model``: its own section and its entry under ``models`` (the architecture),
+    ``binary``, ``train``, ``data`` (which trials it is fitted on) and the :data:`SERVED_PARAMS` it translates with.
+    Sections ``params`` lacks are left out (a params.yaml of another commit may not declare the model)."""
+    entries = {encoding: {model: declared[model]} for encoding, declared in (params.get("models") or {}).items()
+               if isinstance(declared, Mapping) and model in declared}
+    config = {key: params[key] for key in (model, *CONFIG_SECTIONS) if key in params}
+    return config | ({"models": entries} if entries else {})
+
+
+def config_json(params: Mapping[str, Any], model: str) -> str:
+    """:func:`config_params` as canonical JSON: the version's ``params`` tag, the text :func:`config_key` hashes."""
+    return json.dumps(config_params(params, model), sort_keys=True, default=str)
+
+
+def config_key(params: Mapping[str, Any], model: str) -> str:
+    """``<model>-<12 hex>``: the model's name and the first 12 hex digits of the SHA-256 of :func:`config_json`, so
+    the versions made with the same params share a key and the UI's version list tells the others apart."""
+    return f"{model}-{hashlib.sha256(config_json(params, model).encode()).hexdigest()[:12]}"
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Where a registration comes from, which decides whether its version becomes ``@paper`` (:func:`paper_check`).
+
+    ``exp_name``: the DVC experiment that ran the stage (``DVC_EXP_NAME``), None for a plain pipeline run;
+    ``committed_params``: ``params.yaml`` as committed at git HEAD, None where there is none (no git repository, no
+    commit, no such file); ``data_committed``: whether ``data.raw_dir`` holds exactly the files committed at HEAD.
+    The defaults describe an origin nothing is known of, which never moves ``@paper``."""
+
+    exp_name: str | None = None
+    committed_params: Mapping[str, Any] | None = None
+    data_committed: bool = False
+
+
+def paper_check(params: Mapping[str, Any], model: str, origin: Origin) -> str | None:
+    """None when the version the run registers is the project's faithful default on its shipped data, the one
+    ``@paper`` names; else why it is not, as the version's description says it. The rule:
+
+    1. the run is not a DVC experiment (``origin.exp_name`` unset or empty): experiments are trials beside the
+       faithful run (``make repro-quick``, ``dvc exp run -S ...``);
+    2. ``data.raw_dir`` is :data:`PAPER_RAW_DIR`, the shipped digitized participants, and that folder holds its
+       committed files (no participant added, edited or removed);
+    3. the params that make the model (:func:`config_params`) equal those of ``params.yaml`` as committed at git
+       HEAD: an uncommitted edit of params.yaml followed by ``dvc repro`` is a trial too.
+    """
+    raw_dir = str((params.get("data") or {}).get("raw_dir", ""))
+    if origin.exp_name:
+        return f"DVC experiment {origin.exp_name}"
+    if os.path.normpath(raw_dir) != PAPER_RAW_DIR:
+        return f"pipeline run on {raw_dir}"
+    if not origin.data_committed:
+        return f"pipeline run on {PAPER_RAW_DIR} with uncommitted changes there"
+    if origin.committed_params is None:
+        return f"pipeline run on {PAPER_RAW_DIR}, no params.yaml committed at git HEAD to compare with"
+    ours, committed = config_params(params, model), config_params(origin.committed_params, model)
+    if ours != committed:
+        differ = sorted(k for k in ours.keys() | committed.keys() if ours.get(k) != committed.get(k))
+        return f"pipeline run on {PAPER_RAW_DIR}, params differ from params.yaml at git HEAD in {', '.join(differ)}"
+    return None
+
+
+def version_description(model: str, reason: str | None) -> str:
+    """The one line a new version's description holds: what made it (``reason`` from :func:`paper_check`)."""
+    return f"{model}, {reason or f'pipeline run on {PAPER_RAW_DIR} with the committed params (the faithful default)'}"
+
+
 def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params: Mapping[str, Any],
                    reference_scale: float, encoder: str = "reference", register: bool = True,
-                   version_tags: Mapping[str, str] | None = None) -> dict[str, Any]:
+                   version_tags: Mapping[str, str] | None = None, origin: Origin = Origin()) -> dict[str, Any]:
     """Log the model in ``folder`` (the train stage's output) on run ``run_id`` as an MLflow pyfunc model named
-    ``model`` and, with ``register``, register it as ``forcelang-<model>`` unless its newest version already holds the
-    same files and settings (:func:`folder_digest`). ``version_tags`` (data fingerprint, participants, git commit)
-    go on a new version with the params and the digest. Returns ``{"model_uri", "version"}`` (version None when not
-    registered, the existing one's number when the model was already there)."""
+    ``model`` and, with ``register``, register it as ``forcelang-<model>``.
+
+    A version of that name holding the same files and settings (:func:`folder_digest`), whichever its number, is
+    reused: identical fits map to one version. Otherwise a new version gets ``version_tags`` (data fingerprint,
+    participants, git commit), the params (:func:`config_json`), :func:`config_key`, the digest, ``dvc.exp_name``
+    for a DVC experiment, and a one-line description (:func:`version_description`). When :func:`paper_check`
+    passes for ``origin``, alias ``@paper`` moves to the version, new or reused; an experiment's registration never
+    moves it. Returns ``{"model_uri", "version", "new", "alias"}`` (version None when not registered; alias
+    ``"paper"`` when ``@paper`` names the version now, else None)."""
     import tempfile
 
     from forcelang import sbert
@@ -256,17 +343,22 @@ def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params
                                     "translate_method": method_of(params["translate"])},
                           tags=_source_tag())
     if not register:
-        return {"model_uri": info.model_uri, "version": None}
+        return {"model_uri": info.model_uri, "version": None, "new": False, "alias": None}
     name = registered_name(model)
-    client = mlflow.MlflowClient()
-    newest = _newest_version(client, name)
-    if newest is not None and newest.tags.get(DIGEST_TAG) == digest:
-        return {"model_uri": info.model_uri, "version": int(newest.version), "new": False}
-    tags = {**(version_tags or {}), DIGEST_TAG: digest,
-            "params": json.dumps(served_params(params) | {model: params[model], "train": params["train"]},
-                                 sort_keys=True, default=str)}
-    version = mlflow.register_model(info.model_uri, name, tags=tags)
-    return {"model_uri": info.model_uri, "version": int(version.version), "new": True}
+    client = mlflow.MlflowClient(tracking_uri=mlflow.get_tracking_uri(), registry_uri=mlflow.get_registry_uri())
+    reason = paper_check(params, model, origin)
+    found = _version_with_digest(client, name, digest)
+    if found is None:
+        tags = {**(version_tags or {}), DIGEST_TAG: digest, CONFIG_KEY_TAG: config_key(params, model),
+                "params": config_json(params, model), **({EXP_TAG: origin.exp_name} if origin.exp_name else {})}
+        version = str(mlflow.register_model(info.model_uri, name, tags=tags).version)
+        client.update_model_version(name, version, description=version_description(model, reason))
+    else:
+        version = str(found.version)
+    if reason is None:
+        client.set_registered_model_alias(name, PAPER_ALIAS, version)
+    alias = PAPER_ALIAS if _alias_version(client, name, PAPER_ALIAS) == version else None
+    return {"model_uri": info.model_uri, "version": int(version), "new": found is None, "alias": alias}
 
 
 def _log_model(mlflow: Any, **kwargs: Any) -> Any:
@@ -306,14 +398,29 @@ class _PortablePyfunc:
         mlflow_model.save(os.path.join(path, MLMODEL_FILE_NAME))
 
 
-def _newest_version(client: Any, name: str) -> Any:
+def _version_with_digest(client: Any, name: str, digest: str) -> Any:
+    """The version of registered model ``name`` tagged with ``digest`` (:data:`DIGEST_TAG`), among all its versions:
+    the one ``@paper`` names if it is one of them, else the oldest; None when there is none or no model ``name``."""
     from mlflow.exceptions import MlflowException
 
     try:
-        versions = client.search_model_versions(f"name = '{name}'", order_by=["version_number DESC"], max_results=1)
+        versions = client.search_model_versions(f"name = '{name}' AND tags.`{DIGEST_TAG}` = '{digest}'")
     except MlflowException:
         return None
-    return versions[0] if versions else None
+    if not versions:
+        return None
+    paper = _alias_version(client, name, PAPER_ALIAS)
+    return next((v for v in versions if str(v.version) == paper), min(versions, key=lambda v: int(v.version)))
+
+
+def _alias_version(client: Any, name: str, alias: str) -> str | None:
+    """The version ``name@alias`` names, None when the alias is not set."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        return str(client.get_model_version_by_alias(name, alias).version)
+    except MlflowException:
+        return None
 
 
 def _source_tag() -> dict[str, str]:
@@ -336,9 +443,10 @@ def _source_tag() -> dict[str, str]:
 
 
 def load_language(uri: str, *, tracking_uri: str | None = None) -> "ForceLanguage":
-    """The :class:`ForceLanguage` of the logged or registered model ``uri`` (``models:/forcelang-DAE_S/latest``,
-    ``models:/forcelang-DAE_S@champion``, ``runs:/<run>/DAE_S``), from the store ``tracking_uri`` (default: MLflow's
-    own resolution, ``MLFLOW_TRACKING_URI``); the process's MLflow URIs are as before afterwards."""
+    """The :class:`ForceLanguage` of the logged or registered model ``uri`` (``models:/forcelang-DAE_S@paper``,
+    ``models:/forcelang-DAE_S/latest``, ``models:/forcelang-DAE_S/3``, ``runs:/<run>/DAE_S``), from the store
+    ``tracking_uri`` (default: MLflow's own resolution, ``MLFLOW_TRACKING_URI``); the process's MLflow URIs are as
+    before afterwards."""
     with _store(tracking_uri):
         loaded = mlflow.pyfunc.load_model(uri)
     wrapped = loaded.unwrap_python_model()

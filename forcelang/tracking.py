@@ -167,9 +167,11 @@ class StageRun:
                        norm_stats: str | Path) -> dict[str, Any] | None:
         """Log the trained model in ``folder`` as an MLflow pyfunc model on this run and register it as
         ``forcelang-<model>`` (``mlflow_models`` params; :func:`forcelang.mlflow_model.log_translator`), the version
-        tagged with the data fingerprint, the participants and the git commit; its reference scale in newtons is the
-        median of ``norm_stats`` (read only when the model is logged). Returns its ``model_uri`` and ``version``;
-        None when tracking is off, the store failed or ``mlflow_models.log`` is false."""
+        tagged with the data fingerprint, the participants and the git commit, and named ``@paper`` when the stage
+        is the faithful default on the shipped data (:func:`_origin`, :func:`forcelang.mlflow_model.paper_check`);
+        its reference scale in newtons is the median of ``norm_stats`` (read only when the model is logged). Returns
+        its ``model_uri``, ``version`` and ``alias``; None when tracking is off, the store failed or
+        ``mlflow_models.log`` is false."""
         config = params["mlflow_models"]
         if set(config) != {"log", "register", "encoder"}:
             raise ValueError(f"params.yaml mlflow_models: expected log, register and encoder, got {dict(config)}")
@@ -191,11 +193,13 @@ class StageRun:
             return mlflow_model.log_translator(mlflow, run_id=self.run_id, model=model, folder=Path(folder),
                                                params=params, reference_scale=median_scale(norm_stats),
                                                encoder=str(config["encoder"]), register=bool(config["register"]),
-                                               version_tags={k: str(v) for k, v in tags.items()})
+                                               version_tags={k: str(v) for k, v in tags.items()},
+                                               origin=_origin(params))
         logged = self._store.call(log)
         if logged:
             self.set_tags({"forcelang.model_uri": logged["model_uri"],
-                           **({"forcelang.model_version": str(logged["version"])} if logged["version"] else {})})
+                           **({"forcelang.model_version": str(logged["version"])} if logged["version"] else {}),
+                           **({"forcelang.model_alias": logged["alias"]} if logged.get("alias") else {})})
         return logged
 
     @contextlib.contextmanager
@@ -252,14 +256,43 @@ def _end_orphans(mlflow: Any) -> None:
             client.set_terminated(run.info.run_id, "KILLED")
 
 
-def _git_commit(root: Path) -> str | None:
-    """The checked-out commit of ``root`` (None outside a git repository)."""
+def _git(args: list[str], cwd: Path) -> str | None:
+    """The output of ``git <args>`` in ``cwd``; None when git fails (no repository, no commit, no git)."""
     import subprocess
     try:
-        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        done = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
-    return (done.stdout.strip() or None) if done.returncode == 0 else None
+    return done.stdout if done.returncode == 0 else None
+
+
+def _git_commit(root: Path) -> str | None:
+    """The checked-out commit of ``root`` (None outside a git repository)."""
+    return (_git(["rev-parse", "HEAD"], root) or "").strip() or None
+
+
+def _origin(params: Mapping[str, Any]) -> Any:
+    """The :class:`~forcelang.mlflow_model.Origin` of a train stage's registration, which decides whether its version
+    becomes ``@paper``: the DVC experiment that runs the stage (``DVC_EXP_NAME``); for a plain pipeline run also
+    ``params.yaml`` as committed at git HEAD and whether ``data.raw_dir`` holds exactly its committed files (tracked
+    by git, nothing changed, added or removed), both read in the working directory, the project root DVC runs a
+    stage in."""
+    import yaml
+
+    from forcelang.mlflow_model import Origin
+
+    if exp_name := os.environ.get("DVC_EXP_NAME"):
+        return Origin(exp_name=exp_name)
+    cwd = Path.cwd()
+    try:
+        committed = yaml.safe_load(_git(["show", "HEAD:./params.yaml"], cwd) or "")
+    except yaml.YAMLError:
+        committed = None
+    raw_dir = str((params.get("data") or {}).get("raw_dir") or "")
+    tracked = raw_dir and _git(["ls-files", "--", raw_dir], cwd)
+    changed = _git(["status", "--porcelain", "--untracked-files=all", "--", raw_dir], cwd) if tracked else None
+    return Origin(committed_params=committed if isinstance(committed, dict) else None,
+                  data_committed=bool(tracked) and changed == "")
 
 
 def _alive(pid: int) -> bool:

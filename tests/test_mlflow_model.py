@@ -1,6 +1,7 @@
 """The translators as MLflow models (``forcelang/mlflow_model.py``): what ``predict`` answers, and end to end what the
 train stages log and register, a fresh process loading ``models:/forcelang-<MODEL>/latest``, ``forcelang translate
---model models:/...``, and ``mlflow models serve`` answering over HTTP.
+--model models:/...``, and ``mlflow models serve`` answering over HTTP. The registry's rules on their own (``@paper``,
+experiments, version reuse, the MLmodel's paths): tests/test_registry.py.
 
 The end-to-end project: 3 simulated participants, the packaged MiniLM encoder, tracking on into the project's own
 SQLite store, and ``dvc repro train_s@DAE_S train_b@SVM_KNN`` at 3 epochs (its stages up to the two trainings).
@@ -181,7 +182,12 @@ def test_train_stages_log_and_register_their_translators(project):
         assert version.tags["data.participants"] == pipeline.data.tags["data.participants"] == "p00,p01,p02"
         assert version.tags["git.commit"] == commit
         assert json.loads(version.tags["params"])[model] == yaml.safe_load((project / "params.yaml").read_text())[model]
-        assert run.data.tags["forcelang.model_version"] == "1"
+        assert run.data.tags["forcelang.model_version"] == "1" and run.data.tags["forcelang.model_alias"] == "paper"
+        paper = store.get_model_version_by_alias(f"forcelang-{model}", "paper")  # `dvc repro` of the commit
+        assert str(paper.version) == "1" and "dvc.exp_name" not in version.tags
+        assert version.tags["forcelang.config_key"].startswith(f"{model}-")
+        assert version.description == (f"{model}, pipeline run on data/raw with the committed params "
+                                       "(the faithful default)")
         logged = store.get_logged_model(run.data.tags["forcelang.model_uri"].removeprefix("models:/"))
         assert logged.source_run_id == run.info.run_id and logged.name == model
         local = Path(urllib.parse.urlparse(logged.artifact_location).path)
@@ -255,12 +261,13 @@ def test_an_unchanged_retrain_adds_no_version_and_a_changed_one_does(project, mo
     params = yaml.safe_load((project / "params.yaml").read_text())
     params["DAE_S"]["lr"] = 0.002
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    sh("dvc", "repro", "train_s@DAE_S", cwd=project)
+    sh("dvc", "repro", "train_s@DAE_S", cwd=project)  # an uncommitted edit: a new version, @paper stays
     versions = {str(v.version): v for v in store.search_model_versions("name = 'forcelang-DAE_S'")}
     assert sorted(versions) == ["1", "2"]
     assert json.loads(versions["2"].tags["params"])["DAE_S"]["lr"] == 0.002
-    store.set_registered_model_alias("forcelang-DAE_S", "champion", "1")  # an alias names a version, as latest does
-    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S@champion",
+    assert str(store.get_model_version_by_alias("forcelang-DAE_S", "paper").version) == "1"
+    assert versions["2"].description.endswith("params differ from params.yaml at git HEAD in DAE_S")
+    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S@paper",
                            "--out", str(tmp_path))
     assert result.exit_code == 0, result.output
     first = pd.read_csv(tmp_path / "move-gently-forward.csv")

@@ -1,13 +1,17 @@
-"""The translators as logged MLflow models (``forcelang/mlflow_model.py``, ``StageRun.log_translator``): a logged
-model names no path of the machine and pins versions PyPI holds.
+"""The registry of the translators (``forcelang/mlflow_model.py``, ``StageRun.log_translator``): which version
+``@paper`` names, what a version's tags and description say, that identical fits map to one version, and that a
+logged model names no path of the machine and pins versions PyPI holds.
 
 The project: a git repository holding the repository's params.yaml (packaged encoder, tracking on into a temp SQLite
 store) and two small participants in ``data/raw``, all committed; cwd there, no DVC environment. Its translator is
-an SVM_KNN fitted once on a small synthetic study. Tests of the whole pipeline: tests/test_mlflow_model.py.
+an SVM_KNN fitted once on a small synthetic study; a DVC experiment is ``DVC_EXP_NAME`` in the environment with an
+edited params.yaml, as ``dvc exp run -n NAME -S ...`` runs a stage. Tests of the whole pipeline:
+tests/test_mlflow_model.py.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import subprocess
 import urllib.parse
@@ -17,7 +21,7 @@ import pytest
 import yaml
 
 from forcelang import mlflow_model
-from forcelang.tracking import stage_run
+from forcelang.tracking import _origin, stage_run
 from conftest import repo_params, synthetic_study, valid_rows, write_participant
 
 MODEL, NAME = "SVM_KNN", "forcelang-SVM_KNN"
@@ -77,6 +81,119 @@ def registry():
 
     uri = os.environ["MLFLOW_TRACKING_URI"]
     return MlflowClient(tracking_uri=uri, registry_uri=uri)
+
+
+def versions(client) -> dict[str, object]:
+    return {str(v.version): v for v in client.search_model_versions(f"name = '{NAME}'")}
+
+
+def experiment(params: dict, monkeypatch, name: str = "sigma-half") -> dict:
+    """``params`` as ``dvc exp run -n NAME -S translate.sigma=0.5`` runs the stage (a served setting: the same weights
+    make another model)."""
+    monkeypatch.setenv("DVC_EXP_NAME", name)
+    edited = copy.deepcopy(params)
+    edited["translate"]["sigma"] = 0.5
+    return edited
+
+
+def test_a_pipeline_run_names_its_version_paper_and_an_experiment_registers_beside_it(project, monkeypatch):
+    client = registry()
+    baseline = train(project)
+    assert baseline["version"] == 1 and baseline["new"] and baseline["alias"] == "paper"
+
+    edited = experiment(project, monkeypatch)
+    trial = train(edited)
+    assert trial["version"] == 2 and trial["new"] and trial["alias"] is None
+    assert str(client.get_model_version_by_alias(NAME, "paper").version) == "1"  # the experiment left it
+    found = versions(client)
+    assert sorted(found) == ["1", "2"]
+    one, two = found["1"], found["2"]
+    assert "dvc.exp_name" not in one.tags and two.tags["dvc.exp_name"] == "sigma-half"
+    assert one.description == f"{MODEL}, pipeline run on data/raw with the committed params (the faithful default)"
+    assert two.description == f"{MODEL}, DVC experiment sigma-half"
+    assert one.tags["forcelang.config_key"] == mlflow_model.config_key(project, MODEL)
+    assert two.tags["forcelang.config_key"] == mlflow_model.config_key(edited, MODEL) != one.tags[
+        "forcelang.config_key"]
+    assert one.tags["forcelang.config_key"].startswith(f"{MODEL}-") and len(one.tags["forcelang.config_key"]) == 20
+    assert yaml.safe_load(two.tags["params"])["translate"]["sigma"] == 0.5
+
+    uri = os.environ["MLFLOW_TRACKING_URI"]
+    paper = mlflow_model.load_language(f"models:/{NAME}@paper", tracking_uri=uri)
+    latest = mlflow_model.load_language(f"models:/{NAME}/latest", tracking_uri=uri)
+    assert paper.params["translate"] == project["translate"]  # the baseline's model, not the experiment's
+    assert latest.params["translate"]["sigma"] == 0.5
+    [train_run] = [r for r in client.search_runs([client.get_experiment_by_name("forcelang").experiment_id],
+                                                 "tags.`dvc.stage` = 'train@SVM_KNN'")
+                   if r.data.tags.get("forcelang.model_version") == "1"]
+    assert train_run.data.tags["forcelang.model_alias"] == "paper"
+
+
+def test_identical_files_map_to_their_version_whichever_is_newest_and_paper_stays(project, monkeypatch):
+    client = registry()
+    train(project)
+    edited = experiment(project, monkeypatch)
+    train(edited)
+    monkeypatch.delenv("DVC_EXP_NAME")
+    again = train(project)  # the baseline once more (dvc repro -f): the files of version 1, version 2 the newest
+    assert again == {**again, "version": 1, "new": False, "alias": "paper"}
+    monkeypatch.setenv("DVC_EXP_NAME", "sigma-half-again")
+    rerun = train(edited)  # the experiment's files once more, under another experiment name
+    assert rerun["version"] == 2 and not rerun["new"] and rerun["alias"] is None
+    assert sorted(versions(client)) == ["1", "2"]
+    assert str(client.get_model_version_by_alias(NAME, "paper").version) == "1"
+
+
+def test_an_uncommitted_params_edit_or_other_data_registers_without_moving_paper(project, monkeypatch):
+    client = registry()
+    train(project)
+    edited = copy.deepcopy(project)
+    edited["translate"]["sigma"] = 0.5  # edited in the workspace, not committed, then `dvc repro`
+    trial = train(edited)
+    assert trial["version"] == 2 and trial["alias"] is None
+    assert versions(client)["2"].description == (f"{MODEL}, pipeline run on data/raw, params differ from params.yaml "
+                                                 "at git HEAD in translate")
+    git("commit", "-qam", "sigma 0.5", cwd=Path.cwd())  # committed: the project's default now
+    committed = train(edited)
+    assert committed == {**committed, "version": 2, "new": False, "alias": "paper"}
+    assert str(client.get_model_version_by_alias(NAME, "paper").version) == "2"
+
+
+def test_the_rule_of_paper(project, monkeypatch):
+    """:func:`mlflow_model.paper_check` on each way a run can differ from the faithful default, and the
+    :class:`Origin` the train stage reads from git and the environment."""
+    params = project
+    origin = _origin(params)
+    assert origin == mlflow_model.Origin(committed_params=params, data_committed=True)
+    assert mlflow_model.paper_check(params, MODEL, origin) is None
+    other = copy.deepcopy(params)
+    other["DAE_B"]["lr"] = 0.5  # another model's section: not what makes SVM_KNN
+    assert mlflow_model.paper_check(other, MODEL, origin) is None
+    other["data"]["raw_dir"] = "data/simulated"
+    assert mlflow_model.paper_check(other, MODEL, origin) == "pipeline run on data/simulated"
+    assert mlflow_model.paper_check(params, MODEL, mlflow_model.Origin()) == (
+        "pipeline run on data/raw with uncommitted changes there")
+
+    (Path("data/raw/p00/trials.csv")).write_text("procedure,trial,phrase,modifier,direction\n")
+    assert not _origin(params).data_committed
+    git("checkout", "--", "data/raw", cwd=Path.cwd())
+    write_participant("data/raw/p02", *valid_rows())  # a participant added, untracked
+    assert not _origin(params).data_committed
+    git("clean", "-qfd", "data/raw", cwd=Path.cwd())
+    assert _origin(params).data_committed
+
+    monkeypatch.setenv("DVC_EXP_NAME", "quick")
+    assert _origin(params) == mlflow_model.Origin(exp_name="quick")
+    assert mlflow_model.paper_check(params, MODEL, _origin(params)) == "DVC experiment quick"
+    monkeypatch.setenv("DVC_EXP_NAME", "")  # set but empty: not an experiment
+    assert _origin(params).exp_name is None
+    monkeypatch.delenv("DVC_EXP_NAME")
+
+    import shutil
+
+    shutil.rmtree(".git")  # outside a git repository nothing can be compared: no @paper
+    origin = _origin(params)
+    assert origin.committed_params is None and not origin.data_committed
+    assert mlflow_model.paper_check(params, MODEL, origin) is not None
 
 
 def test_the_logged_model_names_no_machine_path_and_pins_versions_pypi_holds(project, tmp_path):
