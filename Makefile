@@ -73,9 +73,10 @@ mlflow-ui: install
 ui-screenshots: install browser
 	FORCELANG_UI_SCREENSHOTS=docs/ui $(BIN)/python -m pytest tests/test_mlflow_ui_browser.py -q -rs
 
-# A registered translator over HTTP (docs/serving.md): POST /invocations on SERVE_PORT.
+# A registered translator over HTTP (docs/serving.md): POST /invocations on SERVE_PORT. @paper: the version `make repro`
+# registers from the committed params on the shipped data; /latest would be the last registered, experiments included.
 MODEL      ?= DAE_S
-MODEL_URI  ?= models:/forcelang-$(MODEL)/latest
+MODEL_URI  ?= models:/forcelang-$(MODEL)@paper
 SERVE_PORT ?= 5001
 serve: install
 	MLFLOW_TRACKING_URI=$${MLFLOW_TRACKING_URI:-sqlite:///$(CURDIR)/mlflow.db} $(BIN)/mlflow models serve -m '$(MODEL_URI)' --env-manager local --host 127.0.0.1 -p $(SERVE_PORT)

@@ -156,9 +156,10 @@ def project_models_dir() -> Path:
     return Path(io.load_params(params)["paths"]["models"])
 
 
-MODEL_HELP = ("A model under --models-dir ({default}), or an MLflow model URI: models:/forcelang-DAE_S/latest, "
-              "models:/forcelang-DAE_S@champion, models:/forcelang-DAE_S/3, runs:/<run id>/DAE_S (the project's "
-              "store, or MLFLOW_TRACKING_URI).")
+MODEL_HELP = ("A model under --models-dir ({default}), or an MLflow model URI: models:/forcelang-DAE_S@paper (the "
+              "faithful default `dvc repro` registers), models:/forcelang-DAE_S/latest (the last registered, "
+              "experiments included), models:/forcelang-DAE_S/3, runs:/<run id>/DAE_S (the project's store, or "
+              "MLFLOW_TRACKING_URI).")
 
 
 def load_language(model: str, models_dir: Optional[Path]):

@@ -1,5 +1,5 @@
 """The translators as MLflow models (``forcelang/mlflow_model.py``): what ``predict`` answers, and end to end what the
-train stages log and register, a fresh process loading ``models:/forcelang-<MODEL>/latest``, ``forcelang translate
+train stages log and register, a fresh process loading ``models:/forcelang-<MODEL>@paper``, ``forcelang translate
 --model models:/...``, and ``mlflow models serve`` answering over HTTP. The registry's rules on their own (``@paper``,
 experiments, version reuse, the MLmodel's paths): tests/test_registry.py.
 
@@ -207,7 +207,7 @@ def test_a_fresh_process_loads_the_registered_model_and_translates_both_ways(pro
     trial[["t", "fx", "fy", "fz"]].to_csv(tmp_path / "push.csv", index=False)
     script = f"""
 import json, mlflow, pandas as pd
-model = mlflow.pyfunc.load_model("models:/forcelang-DAE_S/latest")
+model = mlflow.pyfunc.load_model("models:/forcelang-DAE_S@paper")
 text = model.predict(pd.DataFrame({{"text": [{TEXT!r}]}}))
 push = model.predict(pd.read_csv({str(tmp_path / "push.csv")!r}))
 print(json.dumps({{"phrase": text.phrase[0], "force": text.force[0], "described": push.phrase[0]}}))
@@ -236,7 +236,7 @@ def translate_cli(project: Path, monkeypatch, *args: str):
 
 @pytest.mark.slow
 def test_translate_takes_a_model_uri_as_well_as_a_folder(project, tmp_path, monkeypatch):
-    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S/latest",
+    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S@paper",
                            "--out", str(tmp_path))
     assert result.exit_code == 0, result.output
     expected = ForceLanguage.load(project / "models", "DAE_S").translate(TEXT)
@@ -244,7 +244,7 @@ def test_translate_takes_a_model_uri_as_well_as_a_folder(project, tmp_path, monk
     written = pd.read_csv(tmp_path / "move-gently-forward.csv")
     np.testing.assert_allclose(written[["fx", "fy", "fz"]].to_numpy(), expected.force, atol=1e-6)
 
-    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-NOPE/latest")
+    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-NOPE@paper")
     assert result.exit_code == 1 and "forcelang-NOPE" in result.output and "Traceback" not in result.output
     import mlflow  # loading from the project's store (the CLI's URI ends in ?timeout=) left the process's URIs alone
 
@@ -297,7 +297,7 @@ def test_mlflow_models_serve_answers_phrase_to_force_and_force_to_phrase(project
     port = free_port()
     env = {**os.environ, "PATH": f"{VENV_BIN}:{os.environ.get('PATH', '/usr/bin:/bin')}",
            "MLFLOW_TRACKING_URI": f"sqlite:///{project / 'mlflow.db'}"}
-    server = subprocess.Popen([str(VENV_BIN / "mlflow"), "models", "serve", "-m", "models:/forcelang-DAE_S/latest",
+    server = subprocess.Popen([str(VENV_BIN / "mlflow"), "models", "serve", "-m", "models:/forcelang-DAE_S@paper",
                                "--env-manager", "local", "--host", "127.0.0.1", "-p", str(port)],
                               cwd=project, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -310,7 +310,8 @@ def test_mlflow_models_serve_answers_phrase_to_force_and_force_to_phrase(project
             except OSError:
                 assert time.monotonic() < deadline, "mlflow models serve did not answer /ping within 180 s"
                 time.sleep(0.5)
-        local = ForceLanguage.load(project / "models", "DAE_S")
+        # the version @paper names (models/DAE_S holds the last retrain's model when the tests before ran)
+        local = mlflow_model.load_language("models:/forcelang-DAE_S@paper", tracking_uri=env["MLFLOW_TRACKING_URI"])
 
         status, answer = post(port, {"dataframe_split": {"columns": ["text"], "data": [[TEXT]]}})
         assert status == 200, answer
