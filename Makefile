@@ -79,8 +79,9 @@ mlflow-ui: install
 ui-screenshots: install browser
 	FORCELANG_UI_SCREENSHOTS=docs/ui $(BIN)/python -m pytest tests/test_mlflow_ui_browser.py -q -rs
 
-# A registered translator over HTTP (docs/serving.md): POST /invocations on SERVE_PORT; MODEL a model name
-# (models:/forcelang-MODEL@paper) or an MLflow model URI.
+# A registered translator over HTTP (docs/serving.md): POST /invocations on SERVE_PORT. MODEL: a model name, served as
+# models:/forcelang-MODEL@paper (the version `make repro` registers from the committed params on the shipped data;
+# /latest would be the last registered, experiments included), or an MLflow model URI.
 MODEL      ?= DAE_S
 SERVE_PORT ?= 5001
 serve: install

@@ -220,9 +220,10 @@ def project_models_dir() -> Path:
     return Path(io.load_params(params)["paths"]["models"])
 
 
-MODEL_HELP = ("A model name under --models-dir, or an MLflow model URI: models:/forcelang-DAE_S/latest, "
-              "models:/forcelang-DAE_S@champion, models:/forcelang-DAE_S/3 or runs:/RUN_ID/DAE_S, from the "
-              "store MLFLOW_TRACKING_URI names, else the project's.")
+MODEL_HELP = ("A model name under --models-dir, or an MLflow model URI: models:/forcelang-DAE_S@paper (the "
+              "faithful default dvc repro registers), models:/forcelang-DAE_S/latest (the last registered, "
+              "experiments included), models:/forcelang-DAE_S/3 or runs:/RUN_ID/DAE_S, from the store "
+              "MLFLOW_TRACKING_URI names, else the project's.")
 
 
 def existing_store(model: str) -> str:

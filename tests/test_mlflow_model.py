@@ -1,6 +1,7 @@
 """The translators as MLflow models (``forcelang/mlflow_model.py``): what ``predict`` answers, and end to end what the
-train stages log and register, a fresh process loading ``models:/forcelang-<MODEL>/latest``, ``forcelang translate
---model models:/...``, and ``mlflow models serve`` answering over HTTP.
+train stages log and register, a fresh process loading ``models:/forcelang-<MODEL>@paper``, ``forcelang translate
+--model models:/...``, and ``mlflow models serve`` answering over HTTP. The registry's rules on their own (``@paper``,
+experiments, version reuse, the MLmodel's paths): tests/test_registry.py.
 
 The end-to-end project: 3 simulated participants, the packaged MiniLM encoder, tracking on into the project's own
 SQLite store, and ``dvc repro train_s@DAE_S train_b@SVM_KNN`` at 3 epochs (its stages up to the two trainings).
@@ -207,7 +208,12 @@ def test_train_stages_log_and_register_their_translators(project):
         assert version.tags["data.participants"] == pipeline.data.tags["data.participants"] == "p00,p01,p02"
         assert version.tags["git.commit"] == commit
         assert json.loads(version.tags["params"])[model] == yaml.safe_load((project / "params.yaml").read_text())[model]
-        assert run.data.tags["forcelang.model_version"] == "1"
+        assert run.data.tags["forcelang.model_version"] == "1" and run.data.tags["forcelang.model_alias"] == "paper"
+        paper = store.get_model_version_by_alias(f"forcelang-{model}", "paper")  # `dvc repro` of the commit
+        assert str(paper.version) == "1" and "dvc.exp_name" not in version.tags
+        assert version.tags["forcelang.config_key"].startswith(f"{model}-")
+        assert version.description == (f"{model}, pipeline run on data/raw with the committed params "
+                                       "(the faithful default)")
         logged = store.get_logged_model(run.data.tags["forcelang.model_uri"].removeprefix("models:/"))
         assert logged.source_run_id == run.info.run_id and logged.name == model
         local = Path(urllib.parse.urlparse(logged.artifact_location).path)
@@ -227,7 +233,7 @@ def test_a_fresh_process_loads_the_registered_model_and_translates_both_ways(pro
     trial[["t", "fx", "fy", "fz"]].to_csv(tmp_path / "push.csv", index=False)
     script = f"""
 import json, mlflow, pandas as pd
-model = mlflow.pyfunc.load_model("models:/forcelang-DAE_S/latest")
+model = mlflow.pyfunc.load_model("models:/forcelang-DAE_S@paper")
 text = model.predict(pd.DataFrame({{"text": [{TEXT!r}]}}))
 push = model.predict(pd.read_csv({str(tmp_path / "push.csv")!r}))
 print(json.dumps({{"phrase": text.phrase[0], "force": text.force[0], "described": push.phrase[0]}}))
@@ -256,7 +262,7 @@ def translate_cli(project: Path, monkeypatch, *args: str):
 
 @pytest.mark.slow
 def test_translate_takes_a_model_uri_as_well_as_a_folder(project, tmp_path, monkeypatch):
-    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S/latest",
+    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S@paper",
                            "--out", str(tmp_path))
     assert result.exit_code == 0, result.output
     expected = ForceLanguage.load(project / "models", "DAE_S").translate(TEXT)
@@ -264,7 +270,7 @@ def test_translate_takes_a_model_uri_as_well_as_a_folder(project, tmp_path, monk
     written = pd.read_csv(tmp_path / "move-gently-forward.csv")
     np.testing.assert_allclose(written[["fx", "fy", "fz"]].to_numpy(), expected.force, atol=1e-6)
 
-    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-NOPE/latest")
+    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-NOPE@paper")
     assert result.exit_code == 1 and "forcelang-NOPE" in result.output and "Traceback" not in result.output
     import mlflow  # loading from the project's store (the CLI's URI ends in ?timeout=) left the process's URIs alone
 
@@ -281,12 +287,13 @@ def test_an_unchanged_retrain_adds_no_version_and_a_changed_one_does(project, mo
     params = yaml.safe_load((project / "params.yaml").read_text())
     params["DAE_S"]["lr"] = 0.002
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    sh("dvc", "repro", "train_s@DAE_S", cwd=project)
+    sh("dvc", "repro", "train_s@DAE_S", cwd=project)  # an uncommitted edit: a new version, @paper stays
     versions = {str(v.version): v for v in store.search_model_versions("name = 'forcelang-DAE_S'")}
     assert sorted(versions) == ["1", "2"]
     assert json.loads(versions["2"].tags["params"])["DAE_S"]["lr"] == 0.002
-    store.set_registered_model_alias("forcelang-DAE_S", "champion", "1")  # an alias names a version, as latest does
-    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S@champion",
+    assert str(store.get_model_version_by_alias("forcelang-DAE_S", "paper").version) == "1"
+    assert versions["2"].description.endswith("params differ from params.yaml at git HEAD in DAE_S")
+    result = translate_cli(project, monkeypatch, TEXT, "--model", "models:/forcelang-DAE_S@paper",
                            "--out", str(tmp_path))
     assert result.exit_code == 0, result.output
     first = pd.read_csv(tmp_path / "move-gently-forward.csv")
@@ -326,9 +333,11 @@ def test_mlflow_models_serve_answers_phrase_to_force_and_force_to_phrase(project
                 urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=2)
                 break
             except OSError:
-                assert time.monotonic() < deadline, "mlflow models serve did not answer /ping within 180 s"
+                assert time.monotonic() < deadline, "forcelang serve did not answer /ping within 180 s"
                 time.sleep(0.5)
-        local = ForceLanguage.load(project / "models", "DAE_S")
+        # the version @paper names (models/DAE_S holds the last retrain's model when the tests before ran)
+        local = mlflow_model.load_language("models:/forcelang-DAE_S@paper",
+                                           tracking_uri=f"sqlite:///{project / 'mlflow.db'}")
 
         status, answer = post(port, {"dataframe_split": {"columns": ["text"], "data": [[TEXT]]}})
         assert status == 200, answer
