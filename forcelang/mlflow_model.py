@@ -367,6 +367,12 @@ def log_translator(mlflow: Any, *, run_id: str, model: str, folder: Path, params
     return {"model_uri": info.model_uri, "version": int(version), "new": found is None, "alias": alias}
 
 
+#: Whether ``log_model`` loads the logged model and predicts its input example, as MLflow does by default. Off: it
+#: would cost every train stage a model load and MLflow's scoring-server imports for a check that the model's code,
+#: not the fit, passes or fails; tests/test_mlflow_model.py serves the logged model and checks both kinds of input.
+VALIDATE_EXAMPLE = False
+
+
 def _log_model(mlflow: Any, **kwargs: Any) -> Any:
     """``mlflow.pyfunc.log_model`` (the same ``Model.log`` call) with :class:`_PortablePyfunc` as the flavor, and
     without writing bytecode: validating the input example imports the code file from the model's own folder, which
@@ -377,7 +383,8 @@ def _log_model(mlflow: Any, **kwargs: Any) -> Any:
 
     before, sys.dont_write_bytecode = sys.dont_write_bytecode, True
     try:
-        return Model.log(artifact_path=None, flavor=_PortablePyfunc, flavor_name="pyfunc.ModelFromCode", **kwargs)
+        return Model.log(artifact_path=None, flavor=_PortablePyfunc, flavor_name="pyfunc.ModelFromCode",
+                         validate_serving_input=VALIDATE_EXAMPLE, **kwargs)
     finally:
         sys.dont_write_bytecode = before
 
@@ -389,13 +396,13 @@ class _PortablePyfunc:
     each artifact's source as given (``artifacts.<name>.uri``: the model folder, a temporary settings file, the
     encoder folder). Loading reads neither: MLflow's model-from-code loader joins the model's own folder with the
     *file name* of ``model_code_path``, and each artifact with its ``path`` inside the model. So the MLmodel records
-    the file name and, as each artifact's ``uri``, its path inside the model; ``Model.log`` then loads the model
-    from these files to validate the input example, before anything is uploaded."""
+    the file name and, as each artifact's ``uri``, its path inside the model, before anything is uploaded."""
 
     @staticmethod
     def save_model(path: str, mlflow_model: Any, **kwargs: Any) -> None:
         from mlflow.models.model import MLMODEL_FILE_NAME, MODEL_CODE_PATH
 
+        kwargs.pop("validate_serving_input", None)  # Model.log's own option, not pyfunc.save_model's
         mlflow.pyfunc.save_model(path=path, mlflow_model=mlflow_model, **kwargs)
         flavor = mlflow_model.flavors[mlflow.pyfunc.FLAVOR_NAME]
         flavor[MODEL_CODE_PATH] = os.path.basename(flavor[MODEL_CODE_PATH])
