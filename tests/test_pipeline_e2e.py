@@ -192,11 +192,12 @@ def test_a_queued_experiment_after_the_committed_baseline_runs_only_the_stages_i
     assert stages_run(sh("dvc", "queue", "logs", "lr-0.003", cwd=project)) == dmlp_b | {"roundtrip", "report"}
 
     shown = list(csv.DictReader(StringIO(sh("dvc", "exp", "show", "--csv", cwd=project))))
-    rows = {row["Experiment"] or row["rev"]: row for row in shown}
+    baseline = next(row for row in shown if row["typ"] == "baseline" and row["rev"] != "workspace")  # the commit
+    experiment = next(row for row in shown if row["Experiment"] == "lr-0.003")
     column = "in_distribution.DMLP_B.FPAcc.mean"
-    assert float(rows["main"][column]) == pytest.approx(  # the baseline's value, not `!`
+    assert float(baseline[column]) == pytest.approx(  # the baseline's value, not `!`
         json.loads((project / "reports" / "metrics.json").read_text())["in_distribution"]["DMLP_B"]["FPAcc"]["mean"])
-    assert float(rows["lr-0.003"][column]) != float(rows["main"][column])
+    assert float(experiment[column]) != float(baseline[column])
     diff = sh("dvc", "metrics", "diff", "HEAD", "lr-0.003", "--json", cwd=project)
     changed = json.loads(diff)["reports/metrics.json"]
     assert column in changed and not any(".DAE_S." in key for key in changed)  # only DMLP_B's metrics moved
