@@ -2,8 +2,8 @@
 
 The project is the real one on a simulated study of 3 participants, with a short protocol (in-distribution only,
 2 seeds, 2-epoch fits) and tracking on, so that the registry holds what a user's `make repro` registers. Its
-``.venv`` is a link to this environment, so ``.venv/bin/...`` lines run as the README writes them. Each line runs
-in the README's order, in one shell per line: servers (``make mlflow-ui``, ``forcelang serve``) are started, must
+``.venv`` is a link to this environment, which each line's shell activates first, as the README says. Each line
+runs in the README's order, in one shell per line: servers (``make mlflow-ui``, ``forcelang serve``) are started, must
 answer, and are stopped; ``dvc queue start`` is followed by waiting for the queue; a placeholder path or file the
 README names (``/path/to/recording/p08``, ``recording.csv``) is made first. The few lines that are not run say why
 in :data:`NOT_RUN`; a README line that is neither run nor listed there fails the test, so a new command cannot go
@@ -36,12 +36,13 @@ pytestmark = pytest.mark.slow
 #: README lines that this test does not run, and why.
 NOT_RUN = {
     "make repro": "the fixture runs `dvc repro` on the small project instead of the paper's protocol",
+    "source .venv/bin/activate": "every line runs in a shell where it was run (README: First steps)",
     "make test": "this is the test suite",
     "make repro-quick": "the quick protocol takes minutes more; the fixture's run covers every stage",
-    ".venv/bin/python -m bench.bench_commands": "a benchmark, not a step of the user's loop",
+    "python -m bench.bench_commands": "a benchmark, not a step of the user's loop",
 }
 #: Lines that start a server: what must answer before it is stopped.
-SERVERS = {"make mlflow-ui": "/health", ".venv/bin/forcelang serve": "/ping"}
+SERVERS = {"make mlflow-ui": "/health", "forcelang serve": "/ping"}
 
 
 def readme_commands() -> list[str]:
@@ -74,21 +75,23 @@ def project(tmp_path_factory) -> Path:
             section["epochs"] = 2
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     shell("git add -A && git -c user.name=t -c user.email=t@t commit -qm project", root)
-    shell(".venv/bin/dvc repro", root)
+    shell("dvc repro", root)
     return root
 
 
 def environment() -> dict[str, str]:
-    """A user's shell: this environment's scripts are not on PATH (the README's lines name `.venv/bin/...`)."""
-    keep = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "DVC_"))}
+    """A user's shell before activation: this environment's scripts are not on PATH."""
+    keep = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "DVC_", "VIRTUAL_ENV"))}
     return {**keep, "PATH": "/usr/bin:/bin", "FORCELANG_QUIET": "1", "GIT_AUTHOR_NAME": "t",
             "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
 
 
 def shell(command: str, cwd: Path, timeout: float = 900) -> str:
-    done = subprocess.run(["bash", "-c", command], cwd=cwd, env=environment(), capture_output=True, text=True,
-                          timeout=timeout)
-    assert done.returncode == 0, f"`{command}` failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+    """Run ``command`` as the README's reader does: in bash, with the environment activated."""
+    done = subprocess.run(["bash", "-c", f"source .venv/bin/activate && {command}"], cwd=cwd, env=environment(),
+                          capture_output=True, text=True, timeout=timeout)
+    assert done.returncode == 0, f"`{command}` failed ({done.returncode}):\n{done.stdout[-3000:]}\n" \
+                                 f"{done.stderr[-3000:]}"
     return done.stdout + done.stderr
 
 
@@ -98,8 +101,8 @@ def serve(command: str, cwd: Path, path: str) -> None:
     env = {**environment(), "PORT": str(port), "FORCELANG_SERVE_PORT": str(port)}
     log = cwd / "server.log"
     with open(log, "w") as out:
-        server = subprocess.Popen(["bash", "-c", command], cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                  start_new_session=True)
+        server = subprocess.Popen(["bash", "-c", f"source .venv/bin/activate && exec {command}"], cwd=cwd, env=env,
+                                  stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + 180
         while True:
@@ -118,7 +121,7 @@ def serve(command: str, cwd: Path, path: str) -> None:
 
 def wait_for_queue(cwd: Path) -> None:
     deadline = time.monotonic() + 1200
-    while re.search(r"\b(Queued|Running)\b", status := shell(".venv/bin/dvc queue status", cwd)):
+    while re.search(r"\b(Queued|Running)\b", status := shell("dvc queue status", cwd)):
         assert time.monotonic() < deadline, f"the queue did not finish:\n{status}"
         time.sleep(3)
     assert "Failed" not in status, status
@@ -145,7 +148,7 @@ def test_every_readme_command_runs_as_written(project):
     for command in commands:
         if command in NOT_RUN:
             continue
-        make_placeholders(command.replace("/path/to/recording", str(project.parent / "recording")), project)
+        make_placeholders(command, project)
         pasted = command.replace("/path/to/recording", str(project.parent / "recording"))
         server = next((path for start, path in SERVERS.items() if command.startswith(start)), None)
         if server is not None:
@@ -159,5 +162,6 @@ def test_every_readme_command_runs_as_written(project):
             if "forcelang describe" in command:
                 assert "(empty phrase)" not in output and output.strip()
         ran.append(command)
-    assert not set(NOT_RUN) - set(commands), f"NOT_RUN lists lines the README no longer has: {set(NOT_RUN) - set(commands)}"
-    assert any("dvc queue start" in c for c in ran) and any(c.startswith(".venv/bin/forcelang serve") for c in ran)
+    gone = set(NOT_RUN) - set(commands)
+    assert not gone, f"NOT_RUN lists lines the README no longer has: {gone}"
+    assert any("dvc queue start" in c for c in ran) and any(c.startswith("forcelang serve") for c in ran)
