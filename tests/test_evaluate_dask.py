@@ -134,7 +134,7 @@ def test_a_worker_with_other_forcelang_code_refuses_to_fit(data, tmp_path, clust
             evaluate(data, tmp_path, "SVM_KNN", with_backend("dask", scheduler=running.scheduler_address))
     finally:
         client.run(other_code, False)
-    assert not list((tmp_path / "checkpoints").iterdir())
+    assert not list((tmp_path / "checkpoints").glob("*"))  # no checkpoint, nor its folder
 
 
 @pytest.mark.parametrize("key, value, message", [
