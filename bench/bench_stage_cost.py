@@ -8,10 +8,12 @@ encoder. Then:
 1. times ``dvc repro`` of the whole protocol from nothing, with tracking on (the default) and with tracking off:
    the figure a user waits for;
 2. runs one stage of each kind again on its own (``python -m stages.X``, as DVC runs it), and splits its wall time
-   into the imports (``python -X importtime``: torch, mlflow, sentence-transformers, the rest), MLflow tracking (the
-   run with tracking on less the run with it off), model logging (train stages: ``mlflow_models.log`` true less
-   false) and the worker pool (evaluation stages: ``eval.workers: auto`` less ``1``);
+   into the imports (``python -X importtime``: torch, sentence-transformers, the rest), MLflow tracking (the run
+   with tracking on less the run with it off; its mlflow imports apart) and model logging (train stages:
+   ``mlflow_models.log`` true less false). An evaluation stage run again finds every split in its checkpoints, so
+   its row is the stage without its fits: the fixed cost alone;
 3. prints a table per stage kind and the whole protocol's seconds by kind (each kind times its number of stages).
+   The whole protocol's ``dvc repro`` less that sum is what DVC itself spends between the stages.
 
     python -m bench.bench_stage_cost [--keep /tmp/cost] [--skip-repro | --repro-only]
 """
@@ -152,10 +154,6 @@ def stage_cost(root: Path, args: list[str], params: dict, env: dict[str, str]) -
     if args[0] == "train":
         write_params(root, merge(params, {"mlflow_models": {"log": False}}))
         cost["model logging"] = wall_on - run(command, root, env)[0]
-    if args[0] == "evaluate":
-        write_params(root, merge(off, {"eval": {"workers": 1 if params["eval"]["workers"] != 1 else "auto"}}))
-        other = run(command, root, env)[0]
-        cost["pool"] = (wall_off - other) if params["eval"]["workers"] != 1 else (other - wall_off)
     write_params(root, params)
     return cost
 
@@ -189,7 +187,7 @@ def main(
         rows = {kind: stage_cost(folder, args, params, env) for kind, _, args in KINDS}
         columns = sorted({c for row in rows.values() for c in row}, key=lambda c: list(
             ["wall", "wall, tracking off", "import torch", "import sbert", "import other", "tracking",
-             "of it mlflow imports", "model logging", "pool"]).index(c))
+             "of it mlflow imports", "model logging"]).index(c))
         print("\nseconds per stage (one stage of each kind, run on its own):\n")
         print("| kind | stages | " + " | ".join(columns) + " |")
         print("| --- | --- | " + " | ".join("---" for _ in columns) + " |")
