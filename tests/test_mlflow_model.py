@@ -1,7 +1,7 @@
 """The translators as MLflow models (``forcelang/mlflow_model.py``): what ``predict`` answers, and end to end what the
 train stages log and register, a fresh process loading ``models:/forcelang-<MODEL>@paper``, ``forcelang translate
 --model models:/...``, and ``mlflow models serve`` answering over HTTP. The registry's rules on their own (``@paper``,
-experiments, version reuse, the MLmodel's paths): tests/test_registry.py.
+experiments, version reuse, the MLmodel's paths): tests/test_mlflow_registry.py.
 
 The end-to-end project: 3 simulated participants, the packaged MiniLM encoder, tracking on into the project's own
 SQLite store, and ``dvc repro train_s@DAE_S train_b@SVM_KNN`` at 3 epochs (its stages up to the two trainings).
