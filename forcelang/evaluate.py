@@ -341,10 +341,3 @@ def write_outputs(setting: str, model: str, *, splits: Sequence[Mapping[str, Any
                                          for field in ("precision", "device")})
     return means
 
-
-def fits(out_dir: str | os.PathLike) -> dict[str, list[str]]:
-    """What an evaluation output's fits ran in: ``{"precision": [...], "device": [...]}`` (empty lists for a model
-    that trains no torch net, or an output without ``fits.json``)."""
-    path = Path(out_dir) / FITS_FILE
-    found = io.read_json(path) if path.is_file() else {}
-    return {field: list(found.get(field, [])) for field in ("precision", "device")}
