@@ -122,8 +122,9 @@ eval:
   settings: [in_distribution, ood_modifier, ood_direction]   # which experiments run (loso: docs/method.md §7)
   seed: 0                        # seeds the split generator
   workers: auto                  # parallel split workers per evaluation stage (auto = CPU cores); not a result param
-  backend: loky                  # where the splits run: loky (worker processes on this machine) | dask (a Dask cluster,
-                                 # eval.dask; docs/cluster.md); not a result param
+  backend: fork                  # where the splits run: fork (worker processes forked from the stage's) | loky (fresh
+                                 # worker interpreters) | dask (a Dask cluster, eval.dask; docs/cluster.md); not a
+                                 # result param
   dask:                          # eval.backend: dask; not result params
     scheduler: ""                # tcp://HOST:PORT of a running `dask scheduler` | "": a LocalCluster of eval.workers
                                  # processes on 127.0.0.1, started and stopped by each evaluation stage

@@ -2,7 +2,7 @@
 
 Where it sits: ``python -m stages.evaluate SETTING MODEL`` (the ``evaluate_{b,s}@(setting, model)`` stages) calls
 :func:`evaluate_setting` with the splits of ``<paths.splits>/<setting>.json``. Each split is a :class:`SplitTask`.
-A worker (:mod:`forcelang.pool`: a loky process here or a Dask worker, ``eval.backend``) trains ``MODEL`` on the
+A worker (:mod:`forcelang.pool`: a process forked from the stage's here, or a Dask worker, ``eval.backend``) trains ``MODEL`` on the
 train rows (scaled units, seed from :func:`split_seed`), predicts the test rows both ways, maps the predicted
 impulses back to newton-seconds with each test trial's own participant ``scale``, scores them with
 :func:`forcelang.metrics.score` and returns it all. The stage's process files each split in the checkpoint store
@@ -292,9 +292,10 @@ def evaluate_setting(
         for result in fit_and_score_together(tasks, desc=f"{setting}/{model} x{len(tasks)}", progress=progress):
             store.save(result["arrays"], result["record"])
     else:
-        # Dask workers are sent the loaded inputs (they may be on machines without the files); loky's read them.
-        data = _load_data(inputs, tuple(sorted(hashes.items()))) if tasks and pool.backend == "dask" else None
-        _run_tasks(tasks, pool=pool, data=data, store=store, desc=f"{setting}/{model}", progress=progress,
+        # The inputs, loaded here once: Dask workers are sent them (they may be on machines without the files),
+        # forked workers inherit them in this process's cache of _load_data; loky's read them from disk.
+        data = _load_data(inputs, tuple(sorted(hashes.items()))) if tasks and pool.backend != "loky" else None
+        _run_tasks(tasks, pool=pool, data=data if pool.backend == "dask" else None, store=store, desc=f"{setting}/{model}", progress=progress,
                    protocol=protocol)
     summary.split_means = write_outputs(setting, model, splits=splits, index_path=inputs.index, out_dir=out,
                                         store=store)

@@ -4,9 +4,14 @@
 each task and hand the results back in the order they finish. Workers only compute: the stage's own process writes
 every file and logs (``forcelang.evaluate``), so a result is the same whichever backend computed it.
 
-- ``loky``: ``eval.workers`` processes (``auto``: one per core) of joblib's loky; with one worker (or one task) the
-  tasks run in the stage's process. ``shared`` is passed as it is (the evaluation passes None: loky workers read
-  their inputs from disk, once per process).
+- ``fork``: ``eval.workers`` processes (``auto``: one per core) forked from the stage's process, so that each starts
+  with the modules and inputs the stage has already loaded (copy-on-write) instead of importing torch anew: a
+  process in milliseconds rather than seconds, which is most of a stage when its fits are short. The stage's process
+  must not have run parallel torch work before the fork (it does not: it only reads and files). POSIX only.
+- ``loky``: ``eval.workers`` fresh interpreters of joblib's loky, which import everything again (the portable
+  choice, e.g. on Windows). ``shared`` is passed as it is (the evaluation passes None: loky workers read their
+  inputs from disk, once per process).
+- With one worker (or one task), ``fork`` and ``loky`` run the tasks in the stage's process.
 - ``dask``, ``eval.dask.scheduler`` empty: a ``LocalCluster`` of ``eval.workers`` processes bound to 127.0.0.1,
   started with the stage and stopped with it. ``tcp://HOST:PORT``: the workers of that running ``dask scheduler``
   (``eval.workers`` does not apply). ``shared`` is sent once to every worker (``Client.scatter``), so a worker
@@ -28,7 +33,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
-BACKENDS = ("loky", "dask")
+BACKENDS = ("fork", "loky", "dask")
 DASK_KEYS = ("scheduler", "connect_timeout")
 _ADDRESS = re.compile(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):\d{1,5}")  # tcp://host:8786, tcp://[::1]:8786
 
@@ -74,8 +79,9 @@ class Pool:
     @contextlib.contextmanager
     def start(self, n_tasks: int) -> Iterator["Workers"]:
         """The started pool for ``n_tasks`` tasks; stopped (a LocalCluster) or left (a scheduler) on exit."""
-        if self.backend == "loky":
-            yield LokyWorkers(slots=resolve_workers(self.workers, n_tasks), threads=self.threads)
+        if self.backend in ("fork", "loky"):
+            slots = resolve_workers(self.workers, n_tasks)
+            yield (ForkWorkers if self.backend == "fork" else LokyWorkers)(slots=slots, threads=self.threads)
             return
         from dask.distributed import Client, LocalCluster  # imported only by a dask run
 
@@ -138,6 +144,40 @@ class LokyWorkers(Workers):
         with parallel_config(backend="loky", inner_max_num_threads=self.threads):
             yield from Parallel(n_jobs=self.slots, return_as="generator_unordered")(
                 delayed(fn)(task, shared) for task in tasks)
+
+
+@dataclass
+class ForkWorkers(Workers):
+    slots: int
+    threads: int
+
+    def imap_unordered(self, fn, tasks, shared=None):
+        if self.slots == 1:
+            yield from (fn(task, shared) for task in tasks)
+            return
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(self.slots, mp_context=multiprocessing.get_context("fork"),
+                                 initializer=_cap_threads, initargs=(self.threads,)) as executor:
+            futures = [executor.submit(fn, task, shared) for task in tasks]
+            try:
+                for future in as_completed(futures):
+                    yield future.result()
+            finally:
+                for future in futures:  # a failed or abandoned stage leaves no task queued
+                    future.cancel()
+
+
+_THREAD_LIMITS: list[Any] = []  # kept alive for the worker's life
+
+
+def _cap_threads(threads: int) -> None:
+    """In a forked worker: BLAS / OpenMP capped at ``threads`` (the fork inherits the stage's pools, sized for every
+    core), as loky's ``inner_max_num_threads`` does for its fresh interpreters."""
+    from threadpoolctl import threadpool_limits
+
+    _THREAD_LIMITS.append(threadpool_limits(limits=threads))
 
 
 class DaskWorkers(Workers):

@@ -171,10 +171,12 @@ def test_damaged_checkpoints_are_discarded_with_a_warning_and_refitted(data, tmp
     assert run(inputs, index, out, seeds=6).reused == [f"seed0{i}" for i in range(6)]
 
 
-def test_results_do_not_depend_on_workers(data, tmp_path):
+@pytest.mark.parametrize("backend", ["fork", "loky"])
+def test_results_do_not_depend_on_workers(data, tmp_path, backend):
     inputs, index = data
-    one = run(inputs, index, tmp_path / "one", model="DMLP_B", workers=1)
-    two = run(inputs, index, tmp_path / "two", model="DMLP_B", workers=2)
+    one = run(inputs, index, tmp_path / "one", model="DMLP_B", workers=1)  # in this process
+    with_backend = {**PARAMS, "eval": {**PARAMS["eval"], "backend": backend}}
+    two = run(inputs, index, tmp_path / "two", model="DMLP_B", params=with_backend, workers=2)
     pd.testing.assert_frame_equal(one.split_means, two.split_means)
     np.testing.assert_array_equal(io.load_npz(tmp_path / "one" / "predictions.npz")["impulse"],
                                   io.load_npz(tmp_path / "two" / "predictions.npz")["impulse"])

@@ -105,7 +105,7 @@ def test_running_scheduler_by_address_gives_the_outputs_of_loky_workers_touch_no
     assert len(client.nthreads()) == 2  # the stage left the cluster running
 
 
-@pytest.mark.parametrize("backend", ["loky", "dask"])
+@pytest.mark.parametrize("backend", ["fork", "loky", "dask"])
 def test_a_failed_split_keeps_the_splits_that_finished(data, tmp_path, backend):
     splits = make_splits(data[1], SETTING, seed=0, options={"seeds": 2, "test_fraction": 0.2})
     bad = {**copy.deepcopy(splits[0]), "name": "bad", "test": [999]}
@@ -138,7 +138,7 @@ def test_a_worker_with_other_forcelang_code_refuses_to_fit(data, tmp_path, clust
 
 
 @pytest.mark.parametrize("key, value, message", [
-    ("backend", "daks", "eval.backend must be one of loky, dask, got 'daks'"),
+    ("backend", "daks", "eval.backend must be one of fork, loky, dask, got 'daks'"),
     ("scheduler", "localhost:8786", "eval.dask.scheduler must be empty .* or a scheduler address tcp://HOST:PORT, "
                                     "got 'localhost:8786'"),
     ("connect_timeout", 0, "eval.dask.connect_timeout must be a positive number of seconds, got 0"),
