@@ -14,25 +14,31 @@ kept in the parent's ``forcelang.config`` tag. A stage joins the newest parent w
 already holds a run of the same stage: then the configuration is reproduced once more (``dvc repro -f``, a rerun
 after a failure or an uncommitted edit) and the stage starts a new parent, as a changed commit, param, data set
 or experiment name does. No process inspection and no state file, so a crash cannot mislead the next run.
-MLflow's ``start_run`` sets the ``mlflow.parentRunId`` and ``mlflow.source.*`` tags of every run.
+Every run carries the ``mlflow.source.*`` tags of the stage's script and its start time on the stage's clock.
 
-Endings: a stage that returns ends FINISHED, one that raises FAILED, one stopped by SIGTERM or Ctrl-C KILLED. A run
-whose process was killed outright (SIGKILL, a crash of the machine) stays RUNNING in the store; every run records
-its host and pid (``forcelang.host``, ``forcelang.pid``), and the next stage on that host marks KILLED every RUNNING
-run whose process is gone.
+The stage process itself never imports mlflow: ``stage_run`` starts a tracking agent beside it
+(:mod:`forcelang.tracking_agent`), which imports mlflow and opens the store while the stage imports and works, and
+runs every call the stage makes, in order. The stage waits for it only when it ends (and for a logged model's URI),
+so that every run is in the store when the stage's process exits.
+
+Endings: a stage that returns ends FINISHED, one that raises FAILED, one stopped by SIGTERM or Ctrl-C KILLED. A stage
+killed outright (SIGKILL) leaves its agent to end its runs KILLED. A run whose agent died too (a crash of the
+machine, a kill of the whole process group) stays RUNNING in the store; every run records the host and pid of its
+agent (``forcelang.host``, ``forcelang.pid``), and the next stage on that host marks KILLED every RUNNING run whose
+process is gone.
 
 A failing store prints one message to stderr and turns the remaining calls into no-ops (``tracking.on_error:
 warn``), or raises ``TrackingError`` after the stage's body (``fail``); the stage's own exceptions pass through
-unchanged. mlflow is imported only when tracking is on.
+unchanged. With tracking off there is no agent, and nothing imports mlflow.
 """
 
 import contextlib
-import hashlib
 import json
 import os
 import re
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -47,6 +53,7 @@ STORE_FILE, ARTIFACTS_DIR = "mlflow.db", "mlartifacts"
 HTTP_ENV_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "15"}
 DIGEST_CHARS = 16  # of the data fingerprint, as the MLflow dataset's digest (the store keeps at most 36)
 SQLITE_TIMEOUT_S = 30  # busy timeout of the default store, so a reader (the UI) never makes a stage hit a lock
+AGENT_CLOSE_TIMEOUT_S = 600  # for the agent to finish logging once the stage is done (a model upload included)
 
 
 class TrackingError(RuntimeError):
@@ -57,7 +64,8 @@ class Terminated(BaseException):
     """SIGTERM arrived while a stage ran (a BaseException, like KeyboardInterrupt, so no ``except Exception`` eats it)."""
 
 
-def _owner() -> dict[str, str]:
+def owner() -> dict[str, str]:
+    """The tags that name the process running a run (to end it if that process dies)."""
     return {HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
 
 
@@ -126,35 +134,181 @@ def select_params(params: Mapping[str, Any], keys: list[str] | None) -> dict[str
     return flat if keys is None else {k: v for found in under.values() for k, v in found.items()}
 
 
+def failure(exc: BaseException, uri: str) -> str:
+    """The one-line message of a failed store call: the store (credentials masked), the error's type and first line."""
+    detail = (str(exc).strip().splitlines() or [""])[0][:240]
+    return f"MLflow tracking failed (store {re.sub(r'//[^/@]+@', '//***@', uri)}): {type(exc).__name__}: {detail}"
+
+
 class _Store:
-    """The store of one stage process: silent when tracking is off, and after its first failure (``error``)."""
+    """The stage's end of its tracking agent: each call is one JSON line to the agent, answered with a reference
+    to its result. Silent when tracking is off, after the first failure (``error``), and in forked workers."""
 
     def __init__(self, config: Mapping[str, Any]) -> None:
         self.config, self.uri, self.error, self._pid = config, tracking_uri(), None, os.getpid()
+        self._agent: subprocess.Popen | None = None
+        self._local: Any = None  # an agent in this process, where mlflow is imported already (nothing to hide)
+        self._count = 0
 
-    def call(self, action: Callable[..., Any], *args: Any) -> Any:
+    def call(self, op: str, *args: Any) -> dict | None:
+        """Send ``op(*args)`` (:data:`forcelang.tracking_agent.OPS`); returns a reference to its result."""
         if not self.config["enabled"] or self.error or os.getpid() != self._pid:  # forked workers never log
             return None
+        if self._agent is None and self._local is None:
+            self._start()
+        self._count += 1
+        call = {"op": op, "args": list(args), "ref": self._count}
+        if self._local is not None:
+            self._local.run(json.loads(json.dumps(call, default=str)))  # what the agent process would receive
+            self.error = self._local.error
+        else:
+            self._send(call)
+        return {"$ref": self._count}
+
+    def value(self, ref: dict | None) -> Any:
+        """The result of the call ``ref`` names, once the agent has run it (None when it failed or is silent)."""
+        if ref is None or self.error or (self._agent is None and self._local is None):
+            return None
+        if self._local is not None:
+            return self._local.value(ref)
+        self._send({"op": "value", "args": [ref]})
+        return self._answer().get("value")
+
+    def close(self) -> None:
+        """Wait until the agent has logged every call; its failure, if any, becomes :attr:`error`."""
+        if self._agent is None or os.getpid() != self._pid:
+            return
+        agent, self._agent = self._agent, None
         try:
-            import mlflow
-            return action(mlflow, *args)
-        except Exception as exc:  # whatever the store raises (HTTP, SQLAlchemy, MLflow), the stage goes on
-            detail = (str(exc).strip().splitlines() or [""])[0][:240]
-            uri = re.sub(r"//[^/@]+@", "//***@", self.uri)
-            self.error = f"MLflow tracking failed (store {uri}): {type(exc).__name__}: {detail}"
-            if self.config["on_error"] == "warn":
-                print(f"forcelang.tracking: {self.error}; the stage's outputs are written but not logged "
-                      "(tracking.on_error: warn)", file=sys.stderr)
+            out, _ = agent.communicate('{"op": "close"}\n', timeout=AGENT_CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            agent.kill()
+            agent.communicate()
+            self._fail(f"the tracking agent did not finish within {AGENT_CLOSE_TIMEOUT_S} s", printed=False)
+            return
+        self._read_error(out.strip().splitlines()[-1:] or [""], agent.returncode)
+
+    def _start(self) -> None:
+        global _EARLY
+        early, _EARLY = _EARLY, None
+        if early is not None and early.args[3:] == [self.config["on_error"], self.uri]:
+            self._agent = early  # started with the process (start_early), for this store
+        elif early is not None:
+            _close_early(early)
+        if self._agent is None and "mlflow" in sys.modules:  # a process that uses MLflow itself (a notebook, a
+            from forcelang.tracking_agent import Agent      # test): log from here, there is no import to hide
+            self._local = Agent(self.uri, self.config["on_error"])
+            return
+        if self._agent is None:
+            try:
+                self._agent = _spawn_agent(self.config["on_error"], self.uri)
+            except OSError as exc:
+                self._fail(failure(exc, self.uri), printed=False)
+                return
+        os.register_at_fork(after_in_child=self._forget)
+
+    def _forget(self) -> None:
+        """In a forked worker: let go of the agent's pipes, so that only the stage's exit ends the agent's input."""
+        agent, self._agent = self._agent, None
+        if agent is not None:
+            for stream in (agent.stdin, agent.stdout):
+                with contextlib.suppress(OSError):
+                    os.close(stream.fileno())
+
+    def _send(self, call: dict) -> None:
+        if self._agent is None:
+            return
+        try:
+            self._agent.stdin.write(json.dumps(call, default=str) + "\n")
+            self._agent.stdin.flush()
+        except OSError:  # the agent is gone: what it said on the way out is its error
+            self.close()
+            if not self.error:
+                self._fail("the tracking agent exited early", printed=False)
+
+    def _answer(self) -> dict:
+        line = self._agent.stdout.readline() if self._agent is not None else ""
+        if not line:
+            self.close()
+            return {}
+        answer = json.loads(line)
+        if answer.get("error"):
+            self.error = answer["error"]
+        return answer
+
+    def _read_error(self, lines: list[str], returncode: int | None) -> None:
+        try:
+            error = json.loads(lines[0]).get("error") if lines[0] else None
+        except ValueError:
+            error = None
+        if error:
+            self.error = error  # the agent printed it already (on_error: warn)
+        elif not lines[0] and not self.error:
+            self._fail(f"the tracking agent exited with code {returncode} before logging", printed=False)
+
+    def _fail(self, message: str, *, printed: bool) -> None:
+        self.error = message if message.startswith("MLflow tracking failed") else (
+            f"MLflow tracking failed (store {re.sub(r'//[^/@]+@', '//***@', self.uri)}): {message}")
+        if not printed and self.config["on_error"] == "warn":
+            print(f"forcelang.tracking: {self.error}; the stage's outputs are written but not logged "
+                  "(tracking.on_error: warn)", file=sys.stderr)
+
+
+_EARLY: subprocess.Popen | None = None  # the agent start_early started, until a stage_run takes it
+
+
+def _spawn_agent(on_error: str, uri: str, script: str | None = None) -> subprocess.Popen:
+    """A tracking agent process for ``uri``, importing the forcelang this process runs; its runs name ``script``
+    (default: this process's) as their source."""
+    import forcelang
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(forcelang.__file__).parents[1]), env.get("PYTHONPATH")]))
+    script = script or (sys.argv[0] if sys.argv else "")
+    return subprocess.Popen([sys.executable, "-m", "forcelang.tracking_agent", script, on_error, uri],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+
+
+def _close_early(agent: subprocess.Popen) -> None:
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        agent.communicate('{"op": "close"}\n', timeout=AGENT_CLOSE_TIMEOUT_S)
+
+
+def start_early(script: str, params_file: str | Path = "params.yaml") -> None:
+    """Start the tracking agent of the stage ``script`` now, when tracking is on in ``params_file``, for the
+    ``stage_run`` this process will open: the ``stages`` package calls this before the stage imports torch or
+    sentence-transformers, so that the agent imports mlflow meanwhile. Any problem with the file is left for the stage
+    to report; an agent no stage takes ends with the process."""
+    global _EARLY
+    if _EARLY is not None or "mlflow" in sys.modules:
+        return
+    try:
+        import yaml
+
+        config = yaml.safe_load(Path(params_file).read_text(encoding="utf-8"))["tracking"]
+        if config["enabled"] is True and config["on_error"] in ("warn", "fail"):
+            _EARLY = _spawn_agent(config["on_error"], tracking_uri(), script)
+    except Exception:  # a missing or broken params.yaml, or no agent: the stage's own checks say what is wrong
+        _EARLY = None
 
 
 class StageRun:
     """One MLflow run; a no-op when tracking is off or the store failed, but its arguments are checked either way
     (metric values must be numbers, artifacts must exist), so a misuse fails the same with tracking on or off."""
 
-    def __init__(self, store: _Store, run_id: str | None, parent_id: str | None, stage: str,
+    def __init__(self, store: _Store, run: dict | None, parent: dict | None, stage: str,
                  fingerprint: Mapping[str, Any] | None = None) -> None:
-        self.run_id, self._store, self._parent_id, self._stage = run_id, store, parent_id, stage
+        self._run, self._store, self._parent, self._stage = run, store, parent, stage
         self.fingerprint = fingerprint  # the raw data's (rawdata.data_fingerprint), None when not logged
+
+    @property
+    def run_id(self) -> str | None:
+        """The MLflow run id (waits for the agent to have created the run; None when not logged)."""
+        return self._store.value(self._run)
+
+    @property
+    def _parent_id(self) -> str | None:
+        return self._store.value(self._parent)
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
         """Log ``metrics`` at ``step`` (0 when None). Summaries (``step=None``) also go on the pipeline run: dotted
@@ -163,22 +317,25 @@ class StageRun:
         values = {str(k): float(v) for k, v in metrics.items()}
         prefix = re.sub(r"[^\w./ :-]", "_", self._stage.replace("@", ".")) + "."
         summary = {k if "." in k else prefix + k: v for k, v in values.items()} if step is None else {}
-        for run_id, logged in ((self.run_id, values), (self._parent_id, summary)):
-            if logged:
-                self._store.call(lambda mlflow: mlflow.log_metrics(logged, step=step, run_id=run_id))
+        for run, logged in ((self._run, values), (self._parent, summary)):
+            if logged and run is not None:
+                self._store.call("log_metrics", logged, step, run)
 
     def set_tags(self, tags: Mapping[str, Any]) -> None:
-        self._store.call(lambda mlflow: [mlflow.MlflowClient().set_tag(self.run_id, k, v) for k, v in tags.items()])
+        if self._run is not None:
+            self._store.call("set_tags", self._run, {str(k): str(v) for k, v in tags.items()})
 
     def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
         if not Path(path).is_file():
             raise FileNotFoundError(f"tracking: artifact {path} is not a file")
-        self._store.call(lambda mlflow: mlflow.log_artifact(str(path), artifact_path, run_id=self.run_id))
+        if self._run is not None:
+            self._store.call("log_artifact", str(Path(path).resolve()), artifact_path, self._run)
 
     def log_artifacts(self, folder: str | Path, artifact_path: str | None = None) -> None:
         if not Path(folder).is_dir():
             raise FileNotFoundError(f"tracking: artifact folder {folder} is not a folder")
-        self._store.call(lambda mlflow: mlflow.log_artifacts(str(folder), artifact_path, run_id=self.run_id))
+        if self._run is not None:
+            self._store.call("log_artifacts", str(Path(folder).resolve()), artifact_path, self._run)
 
     def log_translator(self, folder: str | Path, *, model: str, params: Mapping[str, Any],
                        norm_stats: str | Path) -> dict[str, Any] | None:
@@ -194,7 +351,7 @@ class StageRun:
             raise ValueError(f"params.yaml mlflow_models: expected log, register and encoder, got {dict(config)}")
         if not Path(folder, "config.json").is_file():
             raise FileNotFoundError(f"tracking: {folder} holds no trained model (config.json)")
-        if not config["log"]:
+        if not config["log"] or self._run is None:
             return None
         found = self.fingerprint or {}
         tags = {key: value for key, value in {
@@ -204,27 +361,20 @@ class StageRun:
             "git.commit": _git_commit(repo_root()),
         }.items() if value is not None}
 
-        def log(mlflow: Any) -> dict[str, Any]:
-            from forcelang import mlflow_model
-            from forcelang.preprocess import median_scale
-            return mlflow_model.log_translator(mlflow, run_id=self.run_id, model=model, folder=Path(folder),
-                                               params=params, reference_scale=median_scale(norm_stats),
-                                               encoder=str(config["encoder"]), register=bool(config["register"]),
-                                               version_tags={k: str(v) for k, v in tags.items()},
-                                               origin=_origin(params))
-        logged = self._store.call(log)
-        if logged:
-            self.set_tags({"forcelang.model_uri": logged["model_uri"],
-                           **({"forcelang.model_version": str(logged["version"])} if logged["version"] else {}),
-                           **({"forcelang.model_alias": logged["alias"]} if logged.get("alias") else {})})
-        return logged
+        from forcelang.preprocess import median_scale
+
+        arguments = {"folder": str(Path(folder).resolve()), "model": model, "params": params,
+                     "reference_scale": median_scale(norm_stats), "encoder": str(config["encoder"]),
+                     "register": bool(config["register"]), "version_tags": {k: str(v) for k, v in tags.items()}}
+        return self._store.value(self._store.call("log_translator", self._run, arguments, _origin(params)))
 
     @contextlib.contextmanager
     def nested(self, name: str, params: Mapping[str, Any] | None = None) -> Iterator["StageRun"]:
         """A child run named ``name`` with ``params``; its summaries go on the pipeline run as this run's do."""
-        child_id = self._store.call(_start_run, name, {KIND_TAG: "nested"}, flatten_params(params or {}), self.run_id)
+        child = self._store.call("start_run", name, {KIND_TAG: "nested"}, flatten_params(params or {}), self._run,
+                                 time.time()) if self._run is not None else None
         with _ending(self._store):
-            yield StageRun(self._store, child_id, self._parent_id, self._stage, self.fingerprint)
+            yield StageRun(self._store, child, self._parent, self._stage, self.fingerprint)
 
 
 @contextlib.contextmanager
@@ -238,39 +388,45 @@ def stage_run(stage: str, params: Mapping[str, Any], *, keys: list[str] | None =
     if set(config) != {"enabled", "experiment", "on_error"} or config["on_error"] not in ("warn", "fail"):
         raise ValueError(f"params.yaml tracking: expected enabled, experiment and on_error (warn|fail), got {config}")
     store, stage, stage_params = _Store(config), os.environ.get("DVC_STAGE") or stage, select_params(params, keys)
-    parent_id, ended, found = store.call(_open_parent, config["experiment"], params, stage) or (None, None, None)
-    run_id = store.call(_start_run, stage, {KIND_TAG: "stage", "dvc.stage": stage}, stage_params, parent_id)
+    found = _fingerprint(params) if config["enabled"] else None
+    opened = store.call("open_parent", config["experiment"], params, stage, found, os.environ.get("DVC_EXP_NAME"),
+                        time.time())
+    parent = {**opened, "item": 0} if opened else None
+    run = store.call("start_run", stage, {KIND_TAG: "stage", "dvc.stage": stage}, stage_params, parent, time.time())
     if dataset and found is not None:
-        store.call(_log_dataset, Path(params["data"]["raw_dir"]), found, dataset)
-    with _sigterm_raises(), _ending(store, keep=ended), _ending(store):
-        yield StageRun(store, run_id, parent_id, stage, found)
+        store.call("log_dataset", params["data"]["raw_dir"], found, dataset)
+    try:
+        with _sigterm_raises(), _ending(store, keep={**opened, "item": 1} if opened else None), _ending(store):
+            yield StageRun(store, run, parent, stage, found)
+    finally:
+        store.close()
     if store.error and config["on_error"] == "fail":
         raise TrackingError(f"{store.error}; the stage's outputs are written (tracking.on_error: fail)")
 
 
+def _fingerprint(params: Mapping[str, Any]) -> dict | None:
+    """The raw data's fingerprint (:func:`forcelang.rawdata.fingerprint.data_fingerprint`), None without a raw folder."""
+    raw_dir = (params.get("data") or {}).get("raw_dir")
+    if not raw_dir or not Path(raw_dir).is_dir():
+        return None
+    from forcelang.rawdata.fingerprint import data_fingerprint
+    return data_fingerprint(Path(raw_dir))
+
+
 @contextlib.contextmanager
-def _ending(store: _Store, *, keep: str | None = None) -> Iterator[None]:
+def _ending(store: _Store, *, keep: dict | None = None) -> Iterator[None]:
     """End the innermost active run: FINISHED, KILLED if SIGTERM or Ctrl-C stopped the body, FAILED if it raised
-    (the exception passes on unchanged); a ``keep`` status (a pipeline run that FAILED or was KILLED) stays."""
+    (the exception passes on unchanged); ``keep`` refers to a status that stays (a pipeline run that FAILED or was
+    KILLED)."""
     status = "FAILED"
     try:
         yield
-        status = keep or "FINISHED"
+        status = "FINISHED"
     except (Terminated, KeyboardInterrupt):
-        status = keep or "KILLED"
+        status = "KILLED"
         raise
     finally:
-        store.call(lambda mlflow: mlflow.end_run(status))
-
-
-def _end_orphans(mlflow: Any) -> None:
-    """Mark KILLED the RUNNING runs of this host whose process is gone (killed outright, never ended)."""
-    host, client = socket.gethostname(), mlflow.MlflowClient()
-    for run in mlflow.search_runs(filter_string=f"attributes.status = 'RUNNING' AND tags.`{HOST_TAG}` = '{host}'",
-                                  search_all_experiments=True, output_format="list"):
-        pid = int(run.data.tags.get(PID_TAG, "0"))
-        if pid != os.getpid() and not _alive(pid):
-            client.set_terminated(run.info.run_id, "KILLED")
+        store.call("end_run", status, keep)
 
 
 def _git(args: list[str], cwd: Path) -> str | None:
@@ -288,18 +444,16 @@ def _git_commit(root: Path) -> str | None:
     return (_git(["rev-parse", "HEAD"], root) or "").strip() or None
 
 
-def _origin(params: Mapping[str, Any]) -> Any:
-    """The :class:`~forcelang.mlflow_model.Origin` of a train stage's registration, which decides whether its version
+def _origin(params: Mapping[str, Any]) -> dict[str, Any]:
+    """The fields of the :class:`~forcelang.mlflow_model.Origin` of a train stage's registration, which decides whether its version
     becomes ``@paper``: the DVC experiment that runs the stage (``DVC_EXP_NAME``); for a plain pipeline run also
     ``params.yaml`` as committed at git HEAD and whether ``data.raw_dir`` holds exactly its committed files (tracked
     by git, nothing changed, added or removed), both read in the working directory, the project root DVC runs a
     stage in."""
     import yaml
 
-    from forcelang.mlflow_model import Origin
-
     if exp_name := os.environ.get("DVC_EXP_NAME"):
-        return Origin(exp_name=exp_name)
+        return {"exp_name": exp_name}
     cwd = Path.cwd()
     try:
         committed = yaml.safe_load(_git(["show", "HEAD:./params.yaml"], cwd) or "")
@@ -308,15 +462,20 @@ def _origin(params: Mapping[str, Any]) -> Any:
     raw_dir = str((params.get("data") or {}).get("raw_dir") or "")
     tracked = raw_dir and _git(["ls-files", "--", raw_dir], cwd)
     changed = _git(["status", "--porcelain", "--untracked-files=all", "--", raw_dir], cwd) if tracked else None
-    return Origin(committed_params=committed if isinstance(committed, dict) else None,
-                  data_committed=bool(tracked) and changed == "")
+    return {"committed_params": committed if isinstance(committed, dict) else None,
+            "data_committed": bool(tracked) and changed == ""}
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` of this host is running: not gone, and not a zombie (an agent whose stage died is
+    orphaned, and waits for whatever adopts it to reap it)."""
     with contextlib.suppress(PermissionError):  # another user's process is alive too
         try:
             os.kill(pid, 0)
         except ProcessLookupError:
+            return False
+    with contextlib.suppress(OSError, IndexError):  # /proc/PID/stat: "pid (name) state ..."; Linux only
+        if Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] == "Z":
             return False
     return pid > 0
 
@@ -343,57 +502,3 @@ def raw_dataset(raw_dir: Path, fingerprint: Mapping[str, Any]) -> Any:
         name = dataset_name(raw_dir)
         return from_pandas(table, source=name, digest=str(fingerprint["sha256"])[:DIGEST_CHARS],
                            name=f"{name} ({len(participants)} participants)")
-
-
-def _log_dataset(mlflow: Any, raw_dir: Path, fingerprint: Mapping[str, Any], context: str) -> None:
-    """Log :func:`raw_dataset` as the active run's input in ``context`` (nothing when it does not read)."""
-    data = raw_dataset(raw_dir, fingerprint)
-    if data is not None:
-        mlflow.log_input(data, context=context)
-
-
-def _open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any],
-                 stage: str) -> tuple[str, str | None, dict | None]:
-    """Make the pipeline run active: the newest with this configuration's key that holds no run of ``stage`` yet,
-    or a new one with all params, the ``data.*`` tags and the raw data as its input dataset. Returns its id, its
-    status if FAILED or KILLED, and the raw data's fingerprint (None without a raw folder)."""
-    from mlflow.tracking.context.registry import resolve_tags
-    for name, value in HTTP_ENV_DEFAULTS.items():
-        os.environ.setdefault(name, value)
-    uri = tracking_uri()
-    mlflow.set_tracking_uri(uri)
-    if mlflow.get_experiment_by_name(experiment) is None and uri.startswith("sqlite:///"):  # else the server decides
-        db_folder = sqlite_file(uri).parent
-        mlflow.create_experiment(experiment, (db_folder / ARTIFACTS_DIR / re.sub(r"\W", "_", experiment)).as_uri())
-    mlflow.set_experiment(experiment)
-    _end_orphans(mlflow)
-    exp_name, raw_dir = os.environ.get("DVC_EXP_NAME"), (params.get("data") or {}).get("raw_dir")
-    tags = {KIND_TAG: "pipeline", **({"dvc.exp_name": exp_name} if exp_name else {})}
-    found = None
-    if raw_dir and Path(raw_dir).is_dir():
-        from forcelang.rawdata.fingerprint import data_fingerprint
-        found = data_fingerprint(Path(raw_dir))
-        tags.update({"data.fingerprint": str(found["sha256"]), "data.n_participants": str(len(found["participants"])),
-                     "data.participants": ",".join(map(str, found["participants"]))})
-    # the key: these tags, the params and the git commit that start_run will record (mlflow.source.git.commit)
-    key = json.dumps([resolve_tags().get("mlflow.source.git.commit"), tags, params], sort_keys=True, default=str)
-    tags[CONFIG_TAG] = hashlib.sha256(key.encode()).hexdigest()[:20]
-    runs = mlflow.search_runs(filter_string=f"tags.`{CONFIG_TAG}` = '{tags[CONFIG_TAG]}'", max_results=1,
-                              order_by=["attributes.start_time DESC"], output_format="list")
-    if runs and not mlflow.search_runs(filter_string=f"tags.mlflow.parentRunId = '{runs[0].info.run_id}' AND "
-                                       f"tags.`dvc.stage` = '{stage}'", max_results=1, output_format="list"):
-        run_id = mlflow.start_run(run_id=runs[0].info.run_id).info.run_id
-        mlflow.set_tags(_owner())  # this process runs the pipeline run now
-        return run_id, runs[0].info.status if runs[0].info.status in ("FAILED", "KILLED") else None, found
-    run = mlflow.start_run(run_name=exp_name or f"pipeline {time.strftime('%Y-%m-%d %H:%M:%S')}",
-                           tags={**tags, **_owner()})
-    mlflow.log_params(flatten_params(params))
-    if found is not None:
-        _log_dataset(mlflow, Path(raw_dir), found, "pipeline")
-    return run.info.run_id, False, found
-
-
-def _start_run(mlflow: Any, name: str, tags: dict[str, str], params: Mapping[str, str], parent_id: str) -> str:
-    run_id = mlflow.start_run(run_name=name, nested=True, parent_run_id=parent_id, tags={**tags, **_owner()}).info.run_id
-    mlflow.log_params(dict(params), run_id=run_id)
-    return run_id

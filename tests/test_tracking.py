@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -317,7 +318,8 @@ SLEEPING_STAGE = textwrap.dedent("""
     import yaml
     from forcelang.tracking import stage_run
 
-    with stage_run(sys.argv[1], yaml.safe_load(Path("params.yaml").read_text()), keys=["MODEL"]):
+    with stage_run(sys.argv[1], yaml.safe_load(Path("params.yaml").read_text()), keys=["MODEL"]) as run:
+        assert run.run_id  # waits for the agent to have opened the runs
         Path(f"started_{sys.argv[1]}").touch()
         time.sleep(60)
 """)
@@ -327,12 +329,10 @@ def start_sleeping_stage(root: Path, name: str, uri: str) -> subprocess.Popen:
     """A stage process that opens its runs, says so with a file, and sleeps: for killing."""
     (root / "sleeping.py").write_text(SLEEPING_STAGE)
     proc = subprocess.Popen([sys.executable, "sleeping.py", name], cwd=root, env=stage_env(uri),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     for _ in range(600):
         if (root / f"started_{name}").exists() or proc.poll() is not None:
             break
-        import time
-
         time.sleep(0.05)
     assert (root / f"started_{name}").exists(), proc.stderr.read().decode() if proc.poll() is not None else "no start"
     return proc
@@ -350,10 +350,22 @@ def test_sigterm_ends_the_stage_and_its_pipeline_run_killed(local_store, tmp_pat
     assert statuses(local_store) == {"evaluate": "KILLED", "pipeline": "KILLED"}
 
 
-def test_runs_of_a_process_killed_outright_are_marked_killed_by_the_next_stage(local_store, tmp_path):
+def test_a_stage_killed_outright_has_its_runs_ended_killed_by_its_agent(local_store, tmp_path):
     proc = start_sleeping_stage(tmp_path, "train", local_store)
-    proc.kill()  # SIGKILL: no handler runs, the runs stay RUNNING
+    proc.kill()  # SIGKILL to the stage alone: no handler runs in it, its agent sees its input end
     proc.wait(timeout=60)
+    for _ in range(600):
+        if statuses(local_store) != {"train": "RUNNING", "pipeline": "RUNNING"}:
+            break
+        time.sleep(0.1)
+    assert statuses(local_store) == {"train": "KILLED", "pipeline": "KILLED"}
+
+
+def test_runs_of_a_process_group_killed_outright_are_marked_killed_by_the_next_stage(local_store, tmp_path):
+    proc = start_sleeping_stage(tmp_path, "train", local_store)
+    os.killpg(proc.pid, signal.SIGKILL)  # the stage and its agent: the runs stay RUNNING
+    proc.wait(timeout=60)
+    time.sleep(0.5)  # the agent's exit
     assert statuses(local_store) == {"train": "RUNNING", "pipeline": "RUNNING"}
     run_stage("report", write_project_params(tmp_path))  # the next stage, another process's runs
     # the dead process's pipeline run is KILLED, and stays so when the next stage of its configuration joins it

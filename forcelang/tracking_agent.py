@@ -1,0 +1,216 @@
+"""The process that talks to MLflow for one stage: started by :mod:`forcelang.tracking` as the stage begins, so that
+importing mlflow and opening its store (about 3 s of CPU) runs beside the stage's own imports and work instead of
+before them.
+
+It reads one JSON line per call from stdin, ``{"op", "args", "ref"}``, and runs ``OPS[op](mlflow, *args)`` in the
+order sent. An argument ``{"$ref": n}`` (``"item": i``: its i-th element) stands for the result of call ``n``, so the
+stage never waits for a run id. Two calls answer on the result channel (the agent's stdout; MLflow's own output goes
+to stderr): ``value`` (the result of a call, once the agent has got there) and ``close`` (everything is logged).
+
+After the first failure the agent runs nothing more and answers every question with it (``tracking.on_error``:
+``warn`` prints it once to stderr at once; ``fail`` leaves that to the stage). If stdin ends without ``close`` (the
+stage was killed), every run still open ends KILLED. SIGINT and SIGTERM are ignored: a Ctrl-C or a stop reaches the
+stage, which ends its runs and closes.
+
+    python -m forcelang.tracking_agent ARGV0 ON_ERROR URI
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from forcelang.tracking import (ARTIFACTS_DIR, CONFIG_TAG, HOST_TAG, HTTP_ENV_DEFAULTS, KIND_TAG, PID_TAG, alive,
+                                failure, flatten_params, owner, raw_dataset, sqlite_file)
+
+
+def open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage: str, fingerprint: dict | None,
+                exp_name: str | None, at: float) -> tuple[str, str | None]:
+    """Make the pipeline run active: the newest with this configuration's key that holds no run of ``stage`` yet,
+    or a new one with all params, the ``data.*`` tags and the raw data as its input dataset. Returns its id and its
+    status if FAILED or KILLED (which it keeps)."""
+    from mlflow.tracking.context.registry import resolve_tags
+
+    if mlflow.get_experiment_by_name(experiment) is None and mlflow.get_tracking_uri().startswith("sqlite:///"):
+        db_folder = sqlite_file(mlflow.get_tracking_uri()).parent  # a server decides its own artifact root
+        mlflow.create_experiment(experiment, (db_folder / ARTIFACTS_DIR / re.sub(r"\W", "_", experiment)).as_uri())
+    experiment_id = mlflow.set_experiment(experiment).experiment_id
+    end_orphans(mlflow)
+    tags = {KIND_TAG: "pipeline", **({"dvc.exp_name": exp_name} if exp_name else {})}
+    if fingerprint is not None:
+        tags.update({"data.fingerprint": str(fingerprint["sha256"]),
+                     "data.n_participants": str(len(fingerprint["participants"])),
+                     "data.participants": ",".join(map(str, fingerprint["participants"]))})
+    # the key: these tags, the params and the git commit that the run records (mlflow.source.git.commit)
+    key = json.dumps([resolve_tags().get("mlflow.source.git.commit"), tags, params], sort_keys=True, default=str)
+    tags[CONFIG_TAG] = hashlib.sha256(key.encode()).hexdigest()[:20]
+    runs = mlflow.search_runs(filter_string=f"tags.`{CONFIG_TAG}` = '{tags[CONFIG_TAG]}'", max_results=1,
+                              order_by=["attributes.start_time DESC"], output_format="list")
+    if runs and not mlflow.search_runs(filter_string=f"tags.mlflow.parentRunId = '{runs[0].info.run_id}' AND "
+                                       f"tags.`dvc.stage` = '{stage}'", max_results=1, output_format="list"):
+        run_id = mlflow.start_run(run_id=runs[0].info.run_id).info.run_id
+        mlflow.set_tags(owner())  # this process runs the pipeline run now
+        return run_id, runs[0].info.status if runs[0].info.status in ("FAILED", "KILLED") else None
+    run_id = start_run(mlflow, exp_name or f"pipeline {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(at))}",
+                       tags, flatten_params(params), None, at, experiment_id)
+    if fingerprint is not None:
+        log_dataset(mlflow, params["data"]["raw_dir"], fingerprint, "pipeline")
+    return run_id, None
+
+
+def start_run(mlflow: Any, name: str, tags: Mapping[str, str], params: Mapping[str, str], parent_id: str | None,
+              at: float, experiment_id: str | None = None) -> str:
+    """Create a run that started at ``at`` (the stage's clock, not the agent's) as a child of ``parent_id`` (in its
+    experiment) or in ``experiment_id``, make it the active run and log its ``params``; returns its id."""
+    from mlflow.tracking.context.registry import resolve_tags
+
+    client = mlflow.MlflowClient()
+    experiment_id = client.get_run(parent_id).info.experiment_id if parent_id else experiment_id
+    tags = {**tags, **owner(), **({"mlflow.parentRunId": parent_id} if parent_id else {})}
+    run = client.create_run(experiment_id, start_time=int(at * 1000), tags=resolve_tags(tags), run_name=name)
+    mlflow.start_run(run_id=run.info.run_id, nested=mlflow.active_run() is not None)
+    mlflow.log_params(dict(params), run_id=run.info.run_id)
+    return run.info.run_id
+
+
+def end_orphans(mlflow: Any) -> None:
+    """Mark KILLED the RUNNING runs of this host whose process is gone (killed outright, never ended)."""
+    import socket
+
+    host, client = socket.gethostname(), mlflow.MlflowClient()
+    for run in mlflow.search_runs(filter_string=f"attributes.status = 'RUNNING' AND tags.`{HOST_TAG}` = '{host}'",
+                                  search_all_experiments=True, output_format="list"):
+        pid = int(run.data.tags.get(PID_TAG, "0"))
+        if pid != os.getpid() and not alive(pid):
+            client.set_terminated(run.info.run_id, "KILLED")
+
+
+def log_dataset(mlflow: Any, raw_dir: str, fingerprint: Mapping[str, Any], context: str) -> None:
+    """Log the raw data (:func:`forcelang.tracking.raw_dataset`) as the active run's input in ``context``."""
+    data = raw_dataset(Path(raw_dir), fingerprint)
+    if data is not None:
+        mlflow.log_input(data, context=context)
+
+
+def log_metrics(mlflow: Any, metrics: Mapping[str, float], step: int | None, run_id: str) -> None:
+    mlflow.log_metrics(dict(metrics), step=step, run_id=run_id)
+
+
+def set_tags(mlflow: Any, run_id: str, tags: Mapping[str, Any]) -> None:
+    client = mlflow.MlflowClient()
+    for key, value in tags.items():
+        client.set_tag(run_id, key, value)
+
+
+def log_artifact(mlflow: Any, path: str, artifact_path: str | None, run_id: str) -> None:
+    mlflow.log_artifact(path, artifact_path, run_id=run_id)
+
+
+def log_artifacts(mlflow: Any, folder: str, artifact_path: str | None, run_id: str) -> None:
+    mlflow.log_artifacts(folder, artifact_path, run_id=run_id)
+
+
+def log_translator(mlflow: Any, run_id: str, arguments: Mapping[str, Any], origin: Mapping[str, Any]) -> dict:
+    """:func:`forcelang.mlflow_model.log_translator` on the active run ``run_id``, and its URI, version and alias as
+    the run's tags."""
+    from forcelang import mlflow_model
+
+    logged = mlflow_model.log_translator(mlflow, run_id=run_id, folder=Path(arguments["folder"]),
+                                         origin=mlflow_model.Origin(**origin),
+                                         **{k: v for k, v in arguments.items() if k != "folder"})
+    set_tags(mlflow, run_id, {"forcelang.model_uri": logged["model_uri"],
+                              **({"forcelang.model_version": str(logged["version"])} if logged["version"] else {}),
+                              **({"forcelang.model_alias": logged["alias"]} if logged.get("alias") else {})})
+    return logged
+
+
+def end_run(mlflow: Any, status: str, keep: str | None = None) -> None:
+    """End the innermost active run with ``status``, or ``keep`` (a pipeline run that FAILED or was KILLED)."""
+    mlflow.end_run(keep or status)
+
+
+OPS: dict[str, Callable[..., Any]] = {f.__name__: f for f in (
+    open_parent, start_run, log_dataset, log_metrics, set_tags, log_artifact, log_artifacts, log_translator, end_run)}
+
+
+class Agent:
+    """Runs the calls of one stage, in order, until the first failure."""
+
+    def __init__(self, uri: str, on_error: str) -> None:
+        self.uri, self.on_error, self.results, self.error, self._mlflow = uri, on_error, {}, None, None
+
+    def run(self, call: Mapping[str, Any]) -> None:
+        if self.error:
+            return
+        try:
+            args = [self._resolve(a) for a in call["args"]]
+            self.results[call["ref"]] = OPS[call["op"]](self.mlflow, *args)
+        except Exception as exc:  # whatever the store raises (HTTP, SQLAlchemy, MLflow), the stage goes on
+            self.error = failure(exc, self.uri)
+            if self.on_error == "warn":
+                print(f"forcelang.tracking: {self.error}; the stage's outputs are written but not logged "
+                      "(tracking.on_error: warn)", file=sys.stderr, flush=True)
+
+    @property
+    def mlflow(self) -> Any:
+        if self._mlflow is None:
+            for name, value in HTTP_ENV_DEFAULTS.items():
+                os.environ.setdefault(name, value)
+            import mlflow
+            mlflow.set_tracking_uri(self.uri)
+            self._mlflow = mlflow
+        return self._mlflow
+
+    def value(self, ref: Mapping[str, Any]) -> Any:
+        return None if self.error else self._resolve(ref)
+
+    def kill_open_runs(self) -> None:
+        """The stage is gone without closing: every run it left open ends KILLED."""
+        if self._mlflow is None or self.error:
+            return
+        try:
+            while self._mlflow.active_run() is not None:
+                self._mlflow.end_run("KILLED")
+        except Exception as exc:
+            self.error = failure(exc, self.uri)
+
+    def _resolve(self, arg: Any) -> Any:
+        if isinstance(arg, dict) and "$ref" in arg:
+            found = self.results.get(arg["$ref"])
+            return found[arg["item"]] if "item" in arg and found is not None else found
+        return arg
+
+
+def main(argv0: str, on_error: str, uri: str) -> None:
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
+    sys.argv[0] = argv0  # MLflow's source tags (name, git commit) describe the stage's script, not this one
+    answers = os.fdopen(os.dup(1), "w", encoding="utf-8")
+    os.dup2(2, 1)  # whatever MLflow prints goes to stderr, never into the answers
+    agent = Agent(uri, on_error)
+    closed = False
+    for line in sys.stdin:
+        call = json.loads(line)
+        if call["op"] == "value":
+            answers.write(json.dumps({"value": agent.value(call["args"][0]), "error": agent.error}, default=str) + "\n")
+            answers.flush()
+        elif call["op"] == "close":
+            closed = True
+            break
+        else:
+            agent.run(call)
+    if not closed:
+        agent.kill_open_runs()
+    answers.write(json.dumps({"error": agent.error}) + "\n")
+    answers.flush()
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:4])
