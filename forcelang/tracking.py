@@ -38,7 +38,6 @@ import os
 import re
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -53,7 +52,6 @@ STORE_FILE, ARTIFACTS_DIR = "mlflow.db", "mlartifacts"
 HTTP_ENV_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "15"}
 DIGEST_CHARS = 16  # of the data fingerprint, as the MLflow dataset's digest (the store keeps at most 36)
 SQLITE_TIMEOUT_S = 30  # busy timeout of the default store, so a reader (the UI) never makes a stage hit a lock
-AGENT_CLOSE_TIMEOUT_S = 600  # for the agent to finish logging once the stage is done (a model upload included)
 
 
 class TrackingError(RuntimeError):
@@ -137,16 +135,17 @@ def select_params(params: Mapping[str, Any], keys: list[str] | None) -> dict[str
 def failure(exc: BaseException, uri: str) -> str:
     """The one-line message of a failed store call: the store (credentials masked), the error's type and first line."""
     detail = (str(exc).strip().splitlines() or [""])[0][:240]
-    return f"MLflow tracking failed (store {re.sub(r'//[^/@]+@', '//***@', uri)}): {type(exc).__name__}: {detail}"
+    return f"MLflow tracking failed (store {_masked(uri)}): {type(exc).__name__}: {detail}"
 
 
 class _Store:
-    """The stage's end of its tracking agent: each call is one JSON line to the agent, answered with a reference
-    to its result. Silent when tracking is off, after the first failure (``error``), and in forked workers."""
+    """The stage's end of its tracking agent (:mod:`forcelang.tracking_channel`): each call is one JSON line to the
+    agent, answered with a reference to its result. Silent when tracking is off, after the first failure
+    (``error``, printed once under ``on_error: warn``), and in forked workers."""
 
     def __init__(self, config: Mapping[str, Any]) -> None:
         self.config, self.uri, self.error, self._pid = config, tracking_uri(), None, os.getpid()
-        self._agent: subprocess.Popen | None = None
+        self._channel: Any = None
         self._local: Any = None  # an agent in this process, where mlflow is imported already (nothing to hide)
         self._count = 0
 
@@ -154,140 +153,111 @@ class _Store:
         """Send ``op(*args)`` (:data:`forcelang.tracking_agent.OPS`); returns a reference to its result."""
         if not self.config["enabled"] or self.error or os.getpid() != self._pid:  # forked workers never log
             return None
-        if self._agent is None and self._local is None:
+        if self._channel is None and self._local is None:
             self._start()
+            if self.error:
+                return None
         self._count += 1
         call = {"op": op, "args": list(args), "ref": self._count}
         if self._local is not None:
-            self._local.run(json.loads(json.dumps(call, default=str)))  # what the agent process would receive
-            self.error = self._local.error
-        else:
-            self._send(call)
+            self._local.run(json.loads(json.dumps(call, default=str)))  # what an agent process would receive
+            self._learn(self._local.error)
+        elif not self._channel.send(call):
+            self._lost()
         return {"$ref": self._count}
 
     def value(self, ref: dict | None) -> Any:
         """The result of the call ``ref`` names, once the agent has run it (None when it failed or is silent)."""
-        if ref is None or self.error or (self._agent is None and self._local is None):
+        if ref is None or self.error or os.getpid() != self._pid:
             return None
         if self._local is not None:
             return self._local.value(ref)
-        self._send({"op": "value", "args": [ref]})
-        return self._answer().get("value")
+        if self._channel is None or not self._channel.send({"op": "value", "args": [ref]}):
+            return None
+        answer = self._channel.answer()
+        if answer is None:
+            self._lost()
+            return None
+        self._learn(answer.get("error"))
+        return answer.get("value")
 
     def close(self) -> None:
         """Wait until the agent has logged every call; its failure, if any, becomes :attr:`error`."""
-        if self._agent is None or os.getpid() != self._pid:
+        if self._channel is None or os.getpid() != self._pid:
             return
-        agent, self._agent = self._agent, None
-        try:
-            out, _ = agent.communicate('{"op": "close"}\n', timeout=AGENT_CLOSE_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            agent.kill()
-            agent.communicate()
-            self._fail(f"the tracking agent did not finish within {AGENT_CLOSE_TIMEOUT_S} s", printed=False)
-            return
-        self._read_error(out.strip().splitlines()[-1:] or [""], agent.returncode)
+        channel, self._channel = self._channel, None
+        answer = channel.close()
+        if answer is None:
+            self._lost()
+        else:
+            self._learn(answer.get("error"))
 
     def _start(self) -> None:
         global _EARLY
         early, _EARLY = _EARLY, None
-        if early is not None and early.args[3:] == [self.config["on_error"], self.uri]:
-            self._agent = early  # started with the process (start_early), for this store
+        if early is not None and (early.on_error, early.uri) == (self.config["on_error"], self.uri):
+            self._channel = early  # opened with the process (start_early), for this store
         elif early is not None:
-            _close_early(early)
-        if self._agent is None and "mlflow" in sys.modules:  # a process that uses MLflow itself (a notebook, a
-            from forcelang.tracking_agent import Agent      # test): log from here, there is no import to hide
-            self._local = Agent(self.uri, self.config["on_error"])
+            early.close()
+        if self._channel is None and "mlflow" in sys.modules:  # a process that uses MLflow itself (a notebook,
+            from forcelang.tracking_agent import Agent         # a test): log from here, there is no import to hide
+            self._local = Agent(self.uri)
             return
-        if self._agent is None:
+        if self._channel is None:
+            from forcelang.tracking_channel import open_channel
             try:
-                self._agent = _spawn_agent(self.config["on_error"], self.uri)
+                self._channel = open_channel(self.config["on_error"], self.uri, _script())
             except OSError as exc:
-                self._fail(failure(exc, self.uri), printed=False)
+                self._learn(failure(exc, self.uri))
                 return
         os.register_at_fork(after_in_child=self._forget)
 
     def _forget(self) -> None:
-        """In a forked worker: let go of the agent's pipes, so that only the stage's exit ends the agent's input."""
-        agent, self._agent = self._agent, None
-        if agent is not None:
-            for stream in (agent.stdin, agent.stdout):
-                with contextlib.suppress(OSError):
-                    os.close(stream.fileno())
+        """In a forked worker: let go of the agent's channel, so that only the stage can end its session."""
+        channel, self._channel = self._channel, None
+        if channel is not None:
+            channel.forget()
 
-    def _send(self, call: dict) -> None:
-        if self._agent is None:
-            return
-        try:
-            self._agent.stdin.write(json.dumps(call, default=str) + "\n")
-            self._agent.stdin.flush()
-        except OSError:  # the agent is gone: what it said on the way out is its error
-            self.close()
-            if not self.error:
-                self._fail("the tracking agent exited early", printed=False)
+    def _lost(self) -> None:
+        self._channel = None
+        self._learn(f"MLflow tracking failed (store {_masked(self.uri)}): the tracking agent stopped before it "
+                    "answered (see its output above, or the agent server's log)")
 
-    def _answer(self) -> dict:
-        line = self._agent.stdout.readline() if self._agent is not None else ""
-        if not line:
-            self.close()
-            return {}
-        answer = json.loads(line)
-        if answer.get("error"):
-            self.error = answer["error"]
-        return answer
-
-    def _read_error(self, lines: list[str], returncode: int | None) -> None:
-        try:
-            error = json.loads(lines[0]).get("error") if lines[0] else None
-        except ValueError:
-            error = None
-        if error:
-            self.error = error  # the agent printed it already (on_error: warn)
-        elif not lines[0] and not self.error:
-            self._fail(f"the tracking agent exited with code {returncode} before logging", printed=False)
-
-    def _fail(self, message: str, *, printed: bool) -> None:
-        self.error = message if message.startswith("MLflow tracking failed") else (
-            f"MLflow tracking failed (store {re.sub(r'//[^/@]+@', '//***@', self.uri)}): {message}")
-        if not printed and self.config["on_error"] == "warn":
-            print(f"forcelang.tracking: {self.error}; the stage's outputs are written but not logged "
-                  "(tracking.on_error: warn)", file=sys.stderr)
+    def _learn(self, error: str | None) -> None:
+        if error and not self.error:
+            self.error = error
+            if self.config["on_error"] == "warn":
+                print(f"forcelang.tracking: {self.error}; the stage's outputs are written but not logged "
+                      "(tracking.on_error: warn)", file=sys.stderr)
 
 
-_EARLY: subprocess.Popen | None = None  # the agent start_early started, until a stage_run takes it
+def _masked(uri: str) -> str:
+    return re.sub(r"//[^/@]+@", "//***@", uri)
 
 
-def _spawn_agent(on_error: str, uri: str, script: str | None = None) -> subprocess.Popen:
-    """A tracking agent process for ``uri``, importing the forcelang this process runs; its runs name ``script``
-    (default: this process's) as their source."""
-    import forcelang
-
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(forcelang.__file__).parents[1]), env.get("PYTHONPATH")]))
-    script = script or (sys.argv[0] if sys.argv else "")
-    return subprocess.Popen([sys.executable, "-m", "forcelang.tracking_agent", script, on_error, uri],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+def _script() -> str:
+    return sys.argv[0] if sys.argv and sys.argv[0] != "-m" else ""
 
 
-def _close_early(agent: subprocess.Popen) -> None:
-    with contextlib.suppress(OSError, subprocess.SubprocessError):
-        agent.communicate('{"op": "close"}\n', timeout=AGENT_CLOSE_TIMEOUT_S)
+_EARLY: Any = None  # the channel start_early opened, until a stage_run takes it
 
 
 def start_early(script: str, params_file: str | Path = "params.yaml") -> None:
-    """Start the tracking agent of the stage ``script`` now, when tracking is on in ``params_file``, for the
+    """Open the tracking agent of the stage ``script`` now, when tracking is on in ``params_file``, for the
     ``stage_run`` this process will open: the ``stages`` package calls this before the stage imports torch or
-    sentence-transformers, so that the agent imports mlflow meanwhile. Any problem with the file is left for the stage
-    to report; an agent no stage takes ends with the process."""
+    sentence-transformers, so that a new agent imports mlflow meanwhile. Any problem with the file is left for the
+    stage to report; an agent no stage takes ends with the process."""
     global _EARLY
     if _EARLY is not None or "mlflow" in sys.modules:
         return
     try:
         import yaml
 
+        from forcelang.tracking_channel import open_channel
+
         config = yaml.safe_load(Path(params_file).read_text(encoding="utf-8"))["tracking"]
         if config["enabled"] is True and config["on_error"] in ("warn", "fail"):
-            _EARLY = _spawn_agent(config["on_error"], tracking_uri(), script)
+            _EARLY = open_channel(config["on_error"], tracking_uri(), script)
     except Exception:  # a missing or broken params.yaml, or no agent: the stage's own checks say what is wrong
         _EARLY = None
 

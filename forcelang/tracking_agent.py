@@ -1,31 +1,39 @@
-"""The process that talks to MLflow for one stage: started by :mod:`forcelang.tracking` as the stage begins, so that
-importing mlflow and opening its store (about 3 s of CPU) runs beside the stage's own imports and work instead of
-before them.
+"""The process that talks to MLflow for a stage, so that the stage itself never imports mlflow (about 3 s of CPU
+per process): an agent process of the stage's own, or a session that the agent server forks for it
+(:mod:`forcelang.tracking_channel` says which).
 
-It reads one JSON line per call from stdin, ``{"op", "args", "ref"}``, and runs ``OPS[op](mlflow, *args)`` in the
-order sent. An argument ``{"$ref": n}`` (``"item": i``: its i-th element) stands for the result of call ``n``, so the
-stage never waits for a run id. Two calls answer on the result channel (the agent's stdout; MLflow's own output goes
-to stderr): ``value`` (the result of a call, once the agent has got there) and ``close`` (everything is logged).
+An agent reads one JSON line per call, ``{"op", "args", "ref"}``, and runs ``OPS[op](mlflow, *args)`` in the order
+sent. An argument ``{"$ref": n}`` (``"item": i``: its i-th element) stands for the result of call ``n``, so the
+stage never waits for a run id. Two calls answer, one line each: ``value`` (the result of a call, once the agent has
+got there) and ``close`` (everything is logged). After the first failure the agent runs nothing more and answers
+every question with it; the stage reports it. If the input ends without ``close`` (the stage was killed), every
+run still open ends KILLED. SIGINT and SIGTERM are ignored: a Ctrl-C or a stop reaches the stage, which ends its runs
+and closes.
 
-After the first failure the agent runs nothing more and answers every question with it (``tracking.on_error``:
-``warn`` prints it once to stderr at once; ``fail`` leaves that to the stage). If stdin ends without ``close`` (the
-stage was killed), every run still open ends KILLED. SIGINT and SIGTERM are ignored: a Ctrl-C or a stop reaches the
-stage, which ends its runs and closes.
+    python -m forcelang.tracking_agent SCRIPT URI                 # one stage's agent, on stdin / stdout
+    python -m forcelang.tracking_agent --server SOCKET IDLE_S     # the agent server
 
-    python -m forcelang.tracking_agent ARGV0 ON_ERROR URI
+The server imports mlflow and everything a session runs, then forks a session for each connection. A session's
+first line is the stage's hello (working directory, environment, script, store URI), which it takes on
+before it runs the stage's calls. The server leaves once no stage has connected for IDLE_S seconds, under the
+socket's lock file, so that a stage never connects to a server on its way out.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import re
 import signal
+import socket
 import sys
 import time
+import traceback
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import IO, Any, Callable, Iterable, Mapping
 
 from forcelang.tracking import (ARTIFACTS_DIR, CONFIG_TAG, HOST_TAG, HTTP_ENV_DEFAULTS, KIND_TAG, PID_TAG, alive,
                                 failure, flatten_params, owner, raw_dataset, sqlite_file)
@@ -143,8 +151,8 @@ OPS: dict[str, Callable[..., Any]] = {f.__name__: f for f in (
 class Agent:
     """Runs the calls of one stage, in order, until the first failure."""
 
-    def __init__(self, uri: str, on_error: str) -> None:
-        self.uri, self.on_error, self.results, self.error, self._mlflow = uri, on_error, {}, None, None
+    def __init__(self, uri: str) -> None:
+        self.uri, self.results, self.error, self._mlflow = uri, {}, None, None
 
     def run(self, call: Mapping[str, Any]) -> None:
         if self.error:
@@ -154,9 +162,6 @@ class Agent:
             self.results[call["ref"]] = OPS[call["op"]](self.mlflow, *args)
         except Exception as exc:  # whatever the store raises (HTTP, SQLAlchemy, MLflow), the stage goes on
             self.error = failure(exc, self.uri)
-            if self.on_error == "warn":
-                print(f"forcelang.tracking: {self.error}; the stage's outputs are written but not logged "
-                      "(tracking.on_error: warn)", file=sys.stderr, flush=True)
 
     @property
     def mlflow(self) -> Any:
@@ -188,29 +193,114 @@ class Agent:
         return arg
 
 
-def main(argv0: str, on_error: str, uri: str) -> None:
+def serve(calls: Iterable[str], answers: IO[str], agent: Agent) -> None:
+    """One stage's session: run its calls until ``close``, answer its questions, end its open runs KILLED if the
+    calls stop without ``close``."""
+    def answer(reply: dict) -> None:
+        answers.write(json.dumps(reply, default=str) + "\n")
+        answers.flush()
+
+    for line in calls:
+        call = json.loads(line)
+        if call["op"] == "value":
+            answer({"value": agent.value(call["args"][0]), "error": agent.error})
+        elif call["op"] == "close":
+            answer({"error": agent.error})
+            return
+        else:
+            agent.run(call)
+    agent.kill_open_runs()
+
+
+def _ignore_stops() -> None:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
+
+
+def main(argv0: str, uri: str) -> None:
+    """One stage's agent on stdin / stdout."""
+    _ignore_stops()
     sys.argv[0] = argv0  # MLflow's source tags (name, git commit) describe the stage's script, not this one
     answers = os.fdopen(os.dup(1), "w", encoding="utf-8")
     os.dup2(2, 1)  # whatever MLflow prints goes to stderr, never into the answers
-    agent = Agent(uri, on_error)
-    closed = False
-    for line in sys.stdin:
-        call = json.loads(line)
-        if call["op"] == "value":
-            answers.write(json.dumps({"value": agent.value(call["args"][0]), "error": agent.error}, default=str) + "\n")
-            answers.flush()
-        elif call["op"] == "close":
-            closed = True
-            break
-        else:
-            agent.run(call)
-    if not closed:
-        agent.kill_open_runs()
-    answers.write(json.dumps({"error": agent.error}) + "\n")
-    answers.flush()
+    serve(sys.stdin, answers, Agent(uri))
+
+
+def server(path: str, idle_s: float) -> None:
+    """The agent server on the Unix socket ``path`` (see the module docstring)."""
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    mask = os.umask(0o177)  # the socket: this user only
+    try:
+        listener.bind(path)
+    finally:
+        os.umask(mask)
+    listener.listen(64)
+    bound = os.stat(path).st_ino
+    _import_for_sessions()
+    signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps the sessions
+    listener.settimeout(1.0)
+    last = time.monotonic()
+    while True:
+        try:
+            conn, _ = listener.accept()
+        except TimeoutError:
+            if time.monotonic() - last < idle_s:
+                continue
+            with open(Path(path).with_suffix(".lock"), "a") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)  # no stage is connecting now
+                listener.setblocking(False)
+                try:
+                    conn, _ = listener.accept()  # one that connected meanwhile is served
+                except BlockingIOError:
+                    listener.close()
+                    with contextlib.suppress(OSError):
+                        if os.stat(path).st_ino == bound:
+                            os.unlink(path)
+                    return
+                listener.settimeout(1.0)
+        last = time.monotonic()
+        conn.setblocking(True)
+        if os.fork() == 0:
+            listener.close()
+            _session(conn)  # never returns
+        conn.close()
+
+
+def _import_for_sessions() -> None:
+    """What a session's calls import, imported once here before any fork."""
+    import mlflow  # noqa: F401
+    import mlflow.data.pandas_dataset  # noqa: F401
+    import mlflow.pyfunc  # noqa: F401
+    import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+    import mlflow.tracking.context.registry  # noqa: F401
+
+    import forcelang.mlflow_model  # noqa: F401
+    import forcelang.rawdata.manifest  # noqa: F401
+
+
+def _session(conn: socket.socket) -> None:
+    """A forked session: take on the stage's hello, serve its calls, exit."""
+    code = 0
+    try:
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # git and other children of MLflow are waited for again
+        _ignore_stops()
+        reader, writer = conn.makefile("r", encoding="utf-8"), conn.makefile("w", encoding="utf-8")
+        hello = json.loads(reader.readline() or "null")
+        if hello:
+            os.chdir(hello["cwd"])
+            os.environ.clear()
+            os.environ.update(hello["env"])
+            sys.argv[:1] = [hello["argv0"]]
+            serve(reader, writer, Agent(hello["uri"]))
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    finally:
+        os._exit(code)
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:4])
+    if sys.argv[1:2] == ["--server"]:
+        server(sys.argv[2], float(sys.argv[3]))
+    else:
+        main(*sys.argv[1:3])

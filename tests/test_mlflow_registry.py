@@ -158,11 +158,16 @@ def test_an_uncommitted_params_edit_or_other_data_registers_without_moving_paper
     assert str(client.get_model_version_by_alias(NAME, "paper").version) == "2"
 
 
+def origin_of(params) -> mlflow_model.Origin:
+    """The origin the train stage reads (its fields, sent to the tracking agent), as an Origin."""
+    return mlflow_model.Origin(**_origin(params))
+
+
 def test_the_rule_of_paper(project, monkeypatch):
     """:func:`mlflow_model.paper_check` on each way a run can differ from the faithful default, and the
     :class:`Origin` the train stage reads from git and the environment."""
     params = project
-    origin = _origin(params)
+    origin = origin_of(params)
     assert origin == mlflow_model.Origin(committed_params=params, data_committed=True)
     assert mlflow_model.paper_check(params, MODEL, origin) is None
     other = copy.deepcopy(params)
@@ -174,24 +179,24 @@ def test_the_rule_of_paper(project, monkeypatch):
         "pipeline run on data/raw with uncommitted changes there")
 
     (Path("data/raw/p00/trials.csv")).write_text("procedure,trial,phrase,modifier,direction\n")
-    assert not _origin(params).data_committed
+    assert not origin_of(params).data_committed
     git("checkout", "--", "data/raw", cwd=Path.cwd())
     write_participant("data/raw/p02", *valid_rows())  # a participant added, untracked
-    assert not _origin(params).data_committed
+    assert not origin_of(params).data_committed
     git("clean", "-qfd", "data/raw", cwd=Path.cwd())
-    assert _origin(params).data_committed
+    assert origin_of(params).data_committed
 
     monkeypatch.setenv("DVC_EXP_NAME", "quick")
-    assert _origin(params) == mlflow_model.Origin(exp_name="quick")
-    assert mlflow_model.paper_check(params, MODEL, _origin(params)) == "DVC experiment quick"
+    assert origin_of(params) == mlflow_model.Origin(exp_name="quick")
+    assert mlflow_model.paper_check(params, MODEL, origin_of(params)) == "DVC experiment quick"
     monkeypatch.setenv("DVC_EXP_NAME", "")  # set but empty: not an experiment
-    assert _origin(params).exp_name is None
+    assert origin_of(params).exp_name is None
     monkeypatch.delenv("DVC_EXP_NAME")
 
     import shutil
 
     shutil.rmtree(".git")  # outside a git repository nothing can be compared: no @paper
-    origin = _origin(params)
+    origin = origin_of(params)
     assert origin.committed_params is None and not origin.data_committed
     assert mlflow_model.paper_check(params, MODEL, origin) is not None
 

@@ -361,11 +361,13 @@ def test_a_stage_killed_outright_has_its_runs_ended_killed_by_its_agent(local_st
     assert statuses(local_store) == {"train": "KILLED", "pipeline": "KILLED"}
 
 
-def test_runs_of_a_process_group_killed_outright_are_marked_killed_by_the_next_stage(local_store, tmp_path):
+def test_runs_whose_agent_was_killed_too_are_marked_killed_by_the_next_stage(local_store, tmp_path):
     proc = start_sleeping_stage(tmp_path, "train", local_store)
-    os.killpg(proc.pid, signal.SIGKILL)  # the stage and its agent: the runs stay RUNNING
+    agent = int(next(r for r in all_runs(local_store) if r.info.run_name == "train").data.tags[tracking.PID_TAG])
+    assert agent != proc.pid  # the runs are the agent's
+    os.kill(agent, signal.SIGKILL)  # a crash of the machine, as far as the store can tell
+    proc.kill()
     proc.wait(timeout=60)
-    time.sleep(0.5)  # the agent's exit
     assert statuses(local_store) == {"train": "RUNNING", "pipeline": "RUNNING"}
     run_stage("report", write_project_params(tmp_path))  # the next stage, another process's runs
     # the dead process's pipeline run is KILLED, and stays so when the next stage of its configuration joins it
