@@ -202,7 +202,10 @@ class _RestrictedUnpickler(pickle._Unpickler):  # the Python implementation: its
 def load_trial_pickle(path: str | Path) -> object:
     """Unpickle one trial file with the restricted unpickler (never runs code from the file; builds nothing larger
     than the file could hold)."""
-    data = Path(path).read_bytes()
+    return _unpickle(Path(path).read_bytes())
+
+
+def _unpickle(data: bytes) -> object:
     return _RestrictedUnpickler(io.BytesIO(data), len(data)).load()
 
 
@@ -223,28 +226,74 @@ def _id_problem(value: object, key: str) -> str | None:
     return None
 
 
-def _force_array(value: object) -> np.ndarray | str:
+#: How deep the walk of a force goes into nested lists and tuples: numpy converts at most 64 dimensions, and a
+#: force has 2.
+_MAX_DEPTH = 32
+_END = object()
+_EXPECTED_FORCE = "expected force as a 4xN array (t, Fx, Fy, Fz)"
+
+
+def _conversion_problem(value: object, size: int) -> str | None:
+    """Why converting ``value`` to a float64 array would build more than a ``size``-byte pickle can hold, or None.
+
+    The array the loader builds is charged like everything the stream builds: at most twice the pickle's bytes
+    (so float32 arrays and lists of pickled floats fit, while a list shared by memo references, which costs the
+    stream two bytes per reference, does not). The count is what :func:`numpy.asarray` would read: every number
+    of nested lists and tuples, a shared object once per reference, an array by its size, and one per container
+    so that walking empty or shared containers is bounded too. The walk keeps one iterator per level and stops as
+    soon as the count is over the limit, so it costs at most the limit's steps whatever the structure."""
+    limit = 2 * size // np.dtype(np.float64).itemsize
+    count, stack = 0, [iter((value,))]
+    while stack and count <= limit:
+        item = next(stack[-1], _END)
+        if item is _END:
+            stack.pop()
+        elif isinstance(item, np.ndarray):
+            count += max(item.size, 1)
+        elif isinstance(item, (list, tuple)):
+            count += 1
+            stack.append(iter(item))
+            if len(stack) > _MAX_DEPTH + 1:
+                return f"{_EXPECTED_FORCE}, found lists nested over {_MAX_DEPTH} deep"
+        else:
+            count += 1
+    if count <= limit:
+        return None
+    return (f"force would take at least {count * 8} bytes as float64 numbers (more than {limit} values, a shared "
+            f"list counted once per reference), more than the {size}-byte pickle can hold")
+
+
+def _force_array(value: object, size: int) -> np.ndarray | str:
     """The 4xN float64 force array of a pickle's ``force`` (an array, or 4 rows of numbers), or what is wrong
-    with it. The shape is checked before converting: rows sharing one object could make a huge array."""
-    expected = "expected force as a 4xN array (t, Fx, Fy, Fz)"
+    with it. Before converting, its shape is checked (by ``len``, a step per row) and its size charged against
+    the pickle's bytes (:func:`_conversion_problem`): rows sharing one object could otherwise make a huge array
+    from a small file. Only then are the rows' items looked at."""
+    problem = _shape_problem(value) or _conversion_problem(value, size) or _item_problem(value)
+    return problem or np.asarray(value, dtype=np.float64)
+
+
+def _shape_problem(value: object) -> str | None:
+    """Why ``value`` is not a 4xN array or 4 rows (lists, tuples, 1-D arrays) of one length, or None."""
     if isinstance(value, np.ndarray):
-        if value.ndim != 2 or value.shape[0] != 4:
-            return f"{expected}, found shape {value.shape}"
-        rows = [value]
-    elif isinstance(value, (list, tuple)) and len(value) == 4:
-        rows = list(value)
-        lengths = {len(r) if isinstance(r, (list, tuple)) or (isinstance(r, np.ndarray) and r.ndim == 1) else -1
-                   for r in rows}
-        if len(lengths) != 1 or -1 in lengths:
-            return f"{expected}, found 4 rows that are not numbers of one length"
-        if not all(isinstance(x, (int, float, np.number)) for r in rows if not isinstance(r, np.ndarray) for x in r):
-            return f"{expected}, found a row with something other than numbers"
-    else:
-        return f"{expected}, found {_short(value)}"
+        return None if value.ndim == 2 and value.shape[0] == 4 else f"{_EXPECTED_FORCE}, found shape {value.shape}"
+    if not isinstance(value, (list, tuple)) or len(value) != 4:
+        return f"{_EXPECTED_FORCE}, found {_short(value)}"
+    lengths = {len(r) if isinstance(r, (list, tuple)) or (isinstance(r, np.ndarray) and r.ndim == 1) else -1
+               for r in value}
+    if len(lengths) != 1 or -1 in lengths:
+        return f"{_EXPECTED_FORCE}, found 4 rows that are not numbers of one length"
+    return None
+
+
+def _item_problem(value: object) -> str | None:
+    """Why the rows of a well-shaped force hold something other than numbers, or None."""
+    rows = [value] if isinstance(value, np.ndarray) else list(value)
+    if not all(isinstance(x, (int, float, np.number)) for r in rows if not isinstance(r, np.ndarray) for x in r):
+        return f"{_EXPECTED_FORCE}, found a row with something other than numbers"
     kinds = {r.dtype.kind for r in rows if isinstance(r, np.ndarray)}
     if kinds - set("iuf"):
-        return f"{expected} of numbers, found an array of kind {''.join(sorted(kinds))!r}"
-    return np.asarray(value, dtype=np.float64)
+        return f"{_EXPECTED_FORCE} of numbers, found an array of kind {''.join(sorted(kinds))!r}"
+    return None
 
 
 def _word(value: object) -> str:
@@ -257,7 +306,8 @@ def _trial_from_pickle(path: Path) -> tuple[dict, np.ndarray]:
         return RawDataError([Problem(str(path), None, column, message)])
 
     try:
-        data = load_trial_pickle(path)
+        raw = path.read_bytes()
+        data = _unpickle(raw)
     except Exception as err:  # untrusted bytes can fail in many ways; each is this file's problem
         raise fail(f"not a loadable trial pickle: {err}") from err
     if not isinstance(data, dict) or any(k not in data for k in _PICKLE_KEYS):
@@ -268,7 +318,7 @@ def _trial_from_pickle(path: Path) -> tuple[dict, np.ndarray]:
         if problem:
             raise fail(problem, key)
     user, number = int(data["user_id"]), int(data["trial_number"])
-    force = _force_array(data["force"])
+    force = _force_array(data["force"], len(raw))
     if isinstance(force, str):
         raise fail(force, "force")
     for key in ("adverb", "first_cartesian_direction", "second_cartesian_direction", "phrase"):

@@ -276,3 +276,56 @@ def test_staging_is_outside_dest_and_a_failed_import_leaves_dest_unchanged(tmp_p
     monkeypatch.setattr(pickle_import, "validate_participant", original)
     assert import_pickles(release, dest) == [dest / "p00", dest / "p01"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw", "release"]
+
+
+_ROW = [True] * 200_000  # one list, pickled once: every further reference to it is a 2-byte memo lookup
+_X = [True] * 1000
+
+
+@pytest.mark.parametrize("force", [
+    pytest.param([[True] * 50_000 for _ in range(4)], id="list"),  # 1 byte per True in the file, 8 as float64
+    pytest.param(tuple(tuple([True] * 50_000) for _ in range(4)), id="tuple"),
+    pytest.param([_ROW] * 4, id="shared"),  # four rows, one memoized list
+    pytest.param([[_X] * 1000] * 4, id="nested"),  # 4 million numbers named by a few kB
+    pytest.param([np.zeros(25_000)] * 4, id="shared-array"),  # one array's bytes, four rows of it
+    pytest.param(np.zeros((4, 50_000), dtype=np.int8), id="int8-array"),  # 1 byte per number, 8 as float64
+])
+def test_forces_of_python_containers_are_charged_before_conversion(tmp_path, force):
+    bad = _dump(tmp_path / "release", "bomb.pkl", _trial(0, 0, "", "left", "") | {"force": force}, protocol=2)
+    size = bad.stat().st_size
+    tracemalloc.start()
+    try:
+        with pytest.raises(RawDataError) as err:
+            import_pickles(tmp_path / "release", tmp_path / "raw")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    [problem] = err.value.problems
+    assert (problem.file, problem.column) == (str(bad), "force")
+    assert f"more than the {size}-byte pickle can hold" in problem.message, problem.message
+    # What was built is the unpickled object itself (up to 8 bytes of references per byte of the file, twice for a
+    # tuple while it is assembled), never the float64 array or the CSV text it would have become.
+    assert peak < 20 * size + 1_000_000, (peak, size)
+    assert not (tmp_path / "raw").exists()
+
+
+def test_a_list_nested_in_itself_is_refused_after_a_bounded_walk(tmp_path):
+    loop: list = []
+    loop.append(loop)
+    bad = _dump(tmp_path / "release", "loop.pkl", _trial(0, 0, "", "left", "") | {"force": [loop] * 4})
+    with pytest.raises(RawDataError) as err:
+        import_pickles(tmp_path / "release", tmp_path / "raw")
+    [problem] = err.value.problems
+    assert problem.file == str(bad) and "nested over 32 deep" in problem.message, problem.message
+
+
+def test_forces_as_lists_of_floats_and_float32_arrays_import(tmp_path):
+    force = _force(2000, 3.0)
+    src = tmp_path / "release"
+    _dump(src, "lists.pkl", _trial(0, 0, "", "left", "") | {"force": force.tolist()}, protocol=2)
+    _dump(src, "tuples.pkl", _trial(0, 1, "", "up", "") | {"force": tuple(map(tuple, force.tolist()))})
+    _dump(src, "float32.pkl", _trial(0, 2, "", "down", "") | {"force": force.astype(np.float32)}, protocol=2)
+    [folder] = import_pickles(src, tmp_path / "raw")
+    table, issues = load_raw(tmp_path / "raw")
+    assert issues.empty and len(table) == 3
+    np.testing.assert_array_equal(table.iloc[0]["fx"], force[1])
