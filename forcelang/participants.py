@@ -14,7 +14,9 @@ copy, not SRC, is what is validated (the ingest validator, the id, duplicates of
 and renamed to ``<raw>/<id>``. So the raw folder holds the participant complete or not at all, even after a
 ``kill -9``, and what lands is exactly what was validated. All findings are raised together as one
 :class:`RawDataError`; a clean folder that only collides with the raw folder (id taken, trials already there) as a
-one-line :class:`ParticipantConflict`.
+one-line :class:`ParticipantConflict`. A file of SRC that is not a regular file (a symbolic link, which could point
+at any file of the system; a FIFO, which would block the read; a device) is refused by name before anything of SRC
+is read or staged.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ from pathlib import Path
 from typing import Iterator
 
 from forcelang.rawdata import (
-    FORCES, TRIALS, Problem, RawDataError, import_pickles, participant_folders, participant_trial_hashes,
-    read_participant,
+    FORCES, TRIALS, NotRegularFile, Problem, RawDataError, import_pickles, open_regular, participant_folders,
+    participant_trial_hashes, read_participant, special_file_problems,
 )
 
 PICKLE_SUFFIXES = (".pkl", ".pickle")
@@ -156,11 +158,23 @@ def _exclusive(lock: Path) -> Iterator[None]:
 
 
 def _copy_into(folder: Path, staging: Path) -> None:
-    """Copy the CSV files of ``folder`` into ``staging``, flushed to disk (a crash after the rename keeps them)."""
+    """Copy the CSV files of ``folder`` into ``staging``, flushed to disk (a crash after the rename keeps them).
+
+    Only regular files are copied, opened without following a link or waiting on a FIFO: one swapped in since
+    :func:`_participant_folder` looked raises :class:`RawDataError`, nothing of it copied. A missing one is left
+    to the validation of the copy."""
     for name in (TRIALS, FORCES):
-        if (folder / name).is_file():
-            shutil.copyfile(folder / name, staging / name)
-            _fsync(staging / name)
+        try:
+            source = os.fdopen(open_regular(folder / name), "rb")
+        except FileNotFoundError:
+            continue
+        except NotRegularFile as err:
+            raise RawDataError([Problem(str(folder / name), None, None, f"{err.kind}: expected a regular file; it "
+                                        "was not read")], summary=f"problem(s) in {folder}; nothing was copied to "
+                                                                  f"{staging.parent}") from None
+        with source, open(staging / name, "wb") as target:
+            shutil.copyfileobj(source, target)
+        _fsync(staging / name)
 
 
 def _rename(staging: Path, target: Path, raw_dir: Path) -> None:
@@ -191,8 +205,8 @@ def _participant_folder(src: Path, scratch: Path) -> tuple[Path | None, list[Pro
         what = "not a folder" if src.exists() else "no such folder"
         return None, [Problem(str(src), None, None, f"{what}: expected a participant folder holding {TRIALS} and "
                                                     f"{FORCES}, or the pickle files of one user")]
-    has_csv = (src / TRIALS).exists() or (src / FORCES).exists()
-    pickles = [] if has_csv else [p for p in src.rglob("*") if p.suffix in PICKLE_SUFFIXES and p.is_file()]
+    has_csv = os.path.lexists(src / TRIALS) or os.path.lexists(src / FORCES)  # a link or FIFO counts: refused
+    pickles = [] if has_csv else [p for p in src.rglob("*") if p.suffix in PICKLE_SUFFIXES and not p.is_dir()]
     if pickles:
         try:
             folders = import_pickles(src, scratch / "import")
@@ -210,6 +224,8 @@ def _participant_folder(src: Path, scratch: Path) -> tuple[Path | None, list[Pro
                                                         f"{FORCES}, found subfolders {', '.join(subfolders[:5])}: "
                                                         "add one participant at a time")]
         if not has_csv:  # nothing to copy: the folder's own problems (empty, missing files)
+            return None, read_participant(src)[1]
+        if special_file_problems(src):  # refused by name, unread; the other file's problems are listed too
             return None, read_participant(src)[1]
         folder = src
     return folder, []

@@ -16,6 +16,7 @@ import os
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -92,6 +93,41 @@ def tree_digest(root: Path) -> dict[str, str]:
     """The sha256 of every file under ``root`` and the list of its paths: equal before and after = untouched."""
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()} | {"dirs": str(sorted(map(str, root.rglob("*"))))}
+
+
+#: What ``make_special`` makes, and the words a refusal of it uses.
+SPECIAL_KINDS = {"symlink": "is a symbolic link", "fifo": "is a FIFO (named pipe)", "device": "is a device file"}
+
+
+def make_special(path: Path, kind: str, target: Path | None = None) -> Path:
+    """Replace ``path`` by a symbolic link to ``target``, a FIFO or a character device (the null device; skips the
+    test where creating one needs privileges this run lacks)."""
+    path.unlink(missing_ok=True)
+    if kind == "symlink":
+        path.symlink_to(target)
+    elif kind == "fifo":
+        os.mkfifo(path)
+    else:
+        try:
+            os.mknod(path, stat.S_IFCHR | 0o600, os.makedev(1, 3))
+        except PermissionError:
+            pytest.skip("creating a device file needs privileges")
+    return path
+
+
+@pytest.fixture
+def no_blocking() -> Iterator[None]:
+    """Fails the test after 60 s instead of letting it hang (a FIFO opened for reading waits for a writer)."""
+    def fail(signum: int, frame: object) -> None:
+        raise TimeoutError("blocked for 60 s: something opened a FIFO or device and waited on it")
+
+    previous = signal.signal(signal.SIGALRM, fail)
+    signal.alarm(60)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 @pytest.fixture

@@ -21,7 +21,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from conftest import REPO, copy_project, repo_params
+from conftest import REPO, SPECIAL_KINDS, copy_project, make_special, repo_params
 from forcelang.cli import app
 from forcelang import participants
 from forcelang.participants import ParticipantConflict, add_participant, next_free_id
@@ -290,3 +290,64 @@ def test_dvc_status_shows_ingest_changed_after_adding(tmp_path, src):
     assert "  ingest: changed deps: data/raw (modified)" in result.output
     status = dvc("status", "ingest")
     assert "ingest:" in status and "changed deps" in status and "data/raw" in status
+
+
+SECRET = "root:$6$SECRET-SALT-4242$hashhashhash:19700:0:99999:7:::"
+
+
+@pytest.fixture
+def secret(tmp_path: Path) -> Path:
+    """A file like the system's shadow password file, with a line that must never be printed."""
+    path = tmp_path / "shadow"
+    path.write_text(SECRET + "\ndaemon:*:19700:0:99999:7:::\n")
+    return path
+
+
+@pytest.mark.parametrize("name, kind", [
+    ("forces.csv", "symlink"), ("trials.csv", "symlink"), ("forces.csv", "fifo"), ("forces.csv", "device"),
+])
+def test_a_file_that_is_no_regular_file_is_refused_by_name_unread_and_unstaged(raw, src, secret, monkeypatch,
+                                                                               no_blocking, name, kind):
+    make_special(src / name, kind, target=secret)
+    copies = []
+    monkeypatch.setattr(participants, "_copy_into", lambda *args: copies.append(args))
+    before = tree_hash(raw)
+    result = CliRunner().invoke(app, ["add-participant", str(src), "--raw-dir", str(raw)])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "SECRET" not in result.output and "daemon" not in result.output
+    [line] = result.stderr.splitlines()  # the other file is valid: one problem, its own line
+    assert line == (f"error: {src / name}: {SPECIAL_KINDS[kind]}: expected a regular file of CSV text with columns "
+                    f"{'procedure,trial,t,fx,fy,fz' if name == 'forces.csv' else 'procedure,trial,phrase,modifier,direction'}"
+                    f"; it was not read; nothing was copied to {raw}")
+    assert copies == [] and not list(raw.glob(".staging-*"))  # refused before anything was staged
+    assert tree_hash(raw) == before
+
+
+def test_a_file_swapped_for_a_link_after_the_check_is_not_copied(raw, src, secret, monkeypatch):
+    check = participants.special_file_problems
+
+    def check_then_swap(folder):  # the source changing between the check and the copy
+        found = check(folder)
+        make_special(src / "forces.csv", "symlink", target=secret)
+        return found
+
+    monkeypatch.setattr(participants, "special_file_problems", check_then_swap)
+    staged = []
+    read = participants.read_participant
+    monkeypatch.setattr(participants, "read_participant", lambda folder: staged.append(folder) or read(folder))
+    with pytest.raises(RawDataError) as err:
+        add_participant(src, raw)
+    assert f"{src / 'forces.csv'}: is a symbolic link" in str(err.value) and "SECRET" not in str(err.value)
+    assert staged == [] and not list(raw.glob(".staging-*"))
+
+
+def test_a_line_that_is_no_header_is_quoted_once_and_bounded(raw, src):
+    forces = src / "forces.csv"
+    forces.write_text("z" * 10_000 + "\x1b[2J\n" + forces.read_text().split("\n", 1)[1])
+    result = CliRunner().invoke(app, ["add-participant", str(src), "--raw-dir", str(raw)])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    [line] = result.stderr.splitlines()
+    assert line.startswith(f"error: {forces}, row 1: not a header line: expected the columns "
+                           "procedure,trial,t,fx,fy,fz, found 'zzz")
+    assert "z" * 81 not in line and "\x1b" not in line and "(10004 characters)" in line
+    assert len(line) < len(f"{forces}{raw}") + 250  # the paths, the message and 80 characters of the line

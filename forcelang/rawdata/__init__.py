@@ -27,12 +27,13 @@ _HOME = {
     "data_fingerprint": "fingerprint", "participant_trial_hashes": "fingerprint",
     "ISSUE_COLUMNS": "loading", "TABLE_COLUMNS": "loading", "RawDataError": "loading", "issues_frame": "loading",
     "load_raw": "loading", "read_participant": "loading", "validate_path": "loading",
-    "FORCES": "layout", "TRIALS": "layout", "participant_folders": "layout",
+    "FORCES": "layout", "TRIALS": "layout", "NotRegularFile": "layout", "open_regular": "layout",
+    "participant_folders": "layout", "special_kind": "layout",
     "MANIFEST": "manifest", "check_manifest": "manifest", "dataset_name": "manifest", "manifest_status": "manifest",
     "UnsafePickleError": "pickle_import", "import_pickles": "pickle_import", "load_trial_pickle": "pickle_import",
     "Problem": "problems",
-    "check_participant": "validation", "read_forces": "validation", "validate_forces": "validation",
-    "validate_participant": "validation",
+    "check_participant": "validation", "read_forces": "validation", "special_file_problems": "validation",
+    "validate_forces": "validation", "validate_participant": "validation",
 }
 
 __all__ = sorted(_HOME)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import difflib
 import io
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -20,7 +21,8 @@ import pandas as pd
 import pyarrow as pa_arrow
 import pyarrow.compute as pc
 
-from forcelang.rawdata.problems import Problem
+from forcelang.rawdata.layout import open_regular
+from forcelang.rawdata.problems import Problem, excerpt
 
 #: forces.csv is read and checked this many bytes (whole lines) at a time, so memory stays a small multiple of the
 #: file's typed rows however large it is.
@@ -78,29 +80,44 @@ def _delimiter_problem(file: str, header: list[str]) -> Problem | None:
     for delimiter, name in ((";", "';'"), ("\t", "tab"), ("|", "'|'")):
         if delimiter in header[0]:
             return Problem(file, 1, None, f"{Path(file).name} uses {name} as delimiter; expected ',' (columns "
-                                          f"{header[0].replace(delimiter, ',')}): save it as comma-separated CSV")
+                                          f"{excerpt(header[0].replace(delimiter, ','))}): save it as "
+                                          "comma-separated CSV")
     return None
 
 
+def _column(name: str) -> str | None:
+    """A header field as the ``column`` of a problem: a short printable name, else None (the message quotes an
+    excerpt of it)."""
+    return name if len(name) <= 40 and name.isprintable() else None
+
+
 def _header_problems(file: str, header: list[str], expected: tuple[str, ...]) -> list[Problem]:
+    """One problem per duplicate, unexpected or missing column; one in all when the first line names none of the
+    expected columns (it is no header: data, or another file), quoting a bounded excerpt of it once."""
     problems = []
     seen: set[str] = set()
     for name in header:
         if name in seen:
-            problems.append(Problem(file, 1, name, f"duplicate column {name!r}: expected each of "
-                                                   f"{','.join(expected)} once"))
+            problems.append(Problem(file, 1, _column(name), f"duplicate column {excerpt(name)}: expected each of "
+                                                            f"{','.join(expected)} once"))
         seen.add(name)
     missing = [c for c in expected if c not in seen]
+    found = excerpt(",".join(header))
+    unexpected = []
     for name in (h for h in dict.fromkeys(header) if h not in expected):
-        close = difflib.get_close_matches(name.strip().lower(), missing, n=1, cutoff=0.5)
+        close = difflib.get_close_matches(name.strip().lower(), missing, n=1, cutoff=0.5) if len(name) <= 80 else []
         if close:
             missing.remove(close[0])
-            message = f"unexpected column {name!r}: did you mean {close[0]!r}?"
+            message = f"unexpected column {excerpt(name)}: did you mean {close[0]!r}?"
         else:
-            message = f"unexpected column {name!r}: expected only {','.join(expected)}"
-        problems.append(Problem(file, 1, name, message))
+            message = f"unexpected column {excerpt(name)}: expected only {','.join(expected)}"
+        unexpected.append(Problem(file, 1, _column(name), message))
+    if len(missing) == len(expected):
+        return [Problem(file, 1, None, f"not a header line: expected the columns {','.join(expected)}, found "
+                                       f"{found}")]
+    problems += unexpected
     problems += [Problem(file, 1, name, f"missing column {name!r}: expected columns {','.join(expected)}, found "
-                                        f"{','.join(header)}") for name in missing]
+                                        f"{found}") for name in missing]
     return problems
 
 
@@ -142,7 +159,7 @@ def _pieces(data: str | bytes | Path, size: int | None) -> Iterator[str | bytes]
     """``data`` (text, bytes, or a file read as bytes) in pieces of about ``size`` that end at a line break (the
     last at the end); all of it in one piece when ``size`` is None. At least one piece, maybe empty."""
     if isinstance(data, Path):
-        with open(data, "rb") as fh:
+        with os.fdopen(open_regular(data), "rb") as fh:
             rest = b""
             while block := fh.read(size or -1):
                 block, rest = rest + block, b""

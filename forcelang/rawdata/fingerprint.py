@@ -8,22 +8,27 @@ that is already in the raw folder under another name or with renumbered trials.
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
 
-from forcelang.rawdata.layout import FORCES, TRIALS, participant_folders
+from forcelang.rawdata.layout import FORCES, TRIALS, open_regular, participant_folders, special_kind
 
 
 def data_fingerprint(raw_dir: str | Path) -> dict:
-    """``{"sha256": digest of every participant's CSV paths (relative) and bytes, "participants": [names]}``."""
+    """``{"sha256": digest of every participant's CSV paths (relative) and bytes, "participants": [names]}``.
+
+    Only regular files are read (a link or FIFO is no data ingest would use: its validation refuses it)."""
     raw_dir = Path(raw_dir)
     folders = participant_folders(raw_dir)
     digest = hashlib.sha256()
-    files = sorted(f for folder in folders for f in (folder / TRIALS, folder / FORCES) if f.is_file())
+    files = sorted(f for folder in folders for f in (folder / TRIALS, folder / FORCES)
+                   if special_kind(f) is None and f.is_file())
     for file in files:
         digest.update(file.relative_to(raw_dir).as_posix().encode() + b"\0")
-        digest.update(hashlib.sha256(file.read_bytes()).digest())
+        with os.fdopen(open_regular(file), "rb") as fh:
+            digest.update(hashlib.sha256(fh.read()).digest())
     return {"sha256": digest.hexdigest(), "participants": [f.name for f in folders]}
 
 

@@ -21,6 +21,7 @@ import os
 import re
 from pathlib import Path, PurePosixPath
 
+from forcelang.rawdata.layout import open_regular, special_kind
 from forcelang.rawdata.problems import Problem
 
 MANIFEST = "SHA256SUMS"
@@ -42,8 +43,10 @@ def dataset_name(path: str | os.PathLike, root: str | os.PathLike | None = None)
 
 
 def file_sha256(path: Path) -> str:
+    """The SHA-256 of a regular file (raises :class:`~forcelang.rawdata.layout.NotRegularFile` for a link, FIFO
+    or device: nothing is followed, and nothing waits on a writer)."""
     digest = hashlib.sha256()
-    with open(path, "rb") as fh:
+    with os.fdopen(open_regular(path), "rb") as fh:
         while block := fh.read(_CHUNK):
             digest.update(block)
     return digest.hexdigest()
@@ -78,7 +81,10 @@ def check_manifest(raw_dir: str | Path) -> list[Problem]:
     entries, problems = read_manifest(raw_dir)
     for relative, expected in entries.items():
         path = raw_dir / relative
-        if not path.is_file():
+        if (kind := special_kind(path)) is not None:
+            problems.append(Problem(str(path), None, None, f"listed in {MANIFEST} but {kind}: expected the regular "
+                                                           "file it lists; it was not read"))
+        elif not path.is_file():
             problems.append(Problem(str(path), None, None, f"listed in {MANIFEST} but missing"))
         elif (found := file_sha256(path)) != expected:
             problems.append(Problem(str(path), None, None, f"edited or damaged: its SHA-256 is {found[:12]}..., "

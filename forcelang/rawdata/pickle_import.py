@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
+import os
 import pickle
 import shutil
 import tempfile
@@ -23,7 +24,9 @@ import numpy as np
 import pandas as pd
 
 from forcelang.io import write_csv
+from forcelang.rawdata.layout import NotRegularFile, open_regular, special_kind
 from forcelang.rawdata.loading import RawDataError
+from forcelang.rawdata.problems import shown
 from forcelang.rawdata.validation import FORCES, TRIALS, Problem, validate_participant
 from forcelang.schemas import FORCES_COLUMNS, TRIALS_COLUMNS
 from forcelang.vocab import compound_direction
@@ -305,11 +308,18 @@ def _trial_from_pickle(path: Path) -> tuple[dict, np.ndarray]:
     def fail(message: str, column: str | None = None) -> RawDataError:
         return RawDataError([Problem(str(path), None, column, message)])
 
+    kind = special_kind(path)
+    if kind is not None:
+        raise fail(f"{kind}: expected a trial pickle, a regular file; it was not read")
     try:
-        raw = path.read_bytes()
+        with os.fdopen(open_regular(path), "rb") as fh:
+            raw = fh.read()
         data = _unpickle(raw)
+    except NotRegularFile as err:  # swapped since it was looked at
+        raise fail(f"{err.kind}: expected a trial pickle, a regular file; it was not read") from None
     except Exception as err:  # untrusted bytes can fail in many ways; each is this file's problem
-        raise fail(f"not a loadable trial pickle: {err}") from err
+        # Bounded: a message may quote the stream (float() of a long string quotes all of it).
+        raise fail(f"not a loadable trial pickle: {shown(str(err), 200)}") from err
     if not isinstance(data, dict) or any(k not in data for k in _PICKLE_KEYS):
         found = sorted(map(_short, data))[:20] if isinstance(data, dict) else type(data).__name__
         raise fail(f"expected a dict with keys {', '.join(_PICKLE_KEYS)}, found {found}")
@@ -353,7 +363,7 @@ def import_pickles(src: str | Path, dest: str | Path) -> list[Path]:
     Returns the new folders.
     """
     src, dest = Path(src), Path(dest)
-    files = sorted(p for p in src.rglob("*") if p.suffix in (".pkl", ".pickle") and p.is_file())
+    files = sorted(p for p in src.rglob("*") if p.suffix in (".pkl", ".pickle") and not p.is_dir())
     if not files:
         raise RawDataError([Problem(str(src), None, None, "no pickle files: expected *.pkl trial files")])
     problems: list[Problem] = []

@@ -14,6 +14,23 @@ from typing import Sequence
 
 #: How many further failing rows a problem lists after its first one.
 MORE_ROWS_SHOWN = 5
+#: How many characters of a file's text a problem quotes at most: a message names what was found, without copying
+#: a file that is not what it should be (a secret, a binary, one endless line) into the terminal or a report.
+EXCERPT_CHARS = 80
+
+
+def excerpt(text: str, limit: int = EXCERPT_CHARS) -> str:
+    """``text`` quoted for a message: escaped as :func:`repr` does (no control characters reach the terminal) and
+    at most ``limit`` characters of it, with how long it was when it is cut."""
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+def shown(text: str, limit: int = EXCERPT_CHARS) -> str:
+    """``text`` as it is when it is short and printable, else its :func:`excerpt`: for text that is usually a
+    plain word or message (a trial id, an error) but comes from a file."""
+    return text if len(text) <= limit and text.isprintable() else excerpt(text, limit)
 
 
 @dataclass(frozen=True)

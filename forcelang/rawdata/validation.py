@@ -32,14 +32,14 @@ from forcelang.rawdata.csv_text import CHUNK_BYTES, Text, Unreadable, WholeText,
 from forcelang.rawdata.plausibility import (
     Limits, keys_of, limits, range_problems, runs, time_failures, trial_failures,
 )
-from forcelang.rawdata.problems import FAILURE_COLUMNS, Problem, also
-from forcelang.rawdata.layout import FORCES, TRIALS
+from forcelang.rawdata.problems import EXCERPT_CHARS, FAILURE_COLUMNS, Problem, also, excerpt, shown
+from forcelang.rawdata.layout import FORCES, TRIALS, NotRegularFile, open_regular, special_kind
 from forcelang.schemas import FORCES_COLUMNS, SAMPLE_COLUMNS, SCHEMAS, TRIALS_COLUMNS, VOCABULARY
 from forcelang.vocab import compound_direction
 
 __all__ = [
     "FORCES", "FORCES_LAYOUTS", "TRIALS", "CheckedParticipant", "Limits", "Problem", "check_participant", "limits",
-    "read_forces", "validate_forces", "validate_participant",
+    "read_forces", "special_file_problems", "validate_forces", "validate_participant",
 ]
 
 
@@ -69,10 +69,14 @@ TableData = str | bytes | pd.DataFrame
 
 
 def _found(value: object) -> str:
-    return "an empty cell" if value == "" else repr(str(value))
+    """A cell as a message quotes it: a bounded, escaped excerpt (:func:`excerpt`)."""
+    return "an empty cell" if value == "" else excerpt(str(value))
 
 
 def _suggest(column: str, value: str) -> str:
+    """``; did you mean ...?`` for a word close to one of the column's vocabulary (none for a long cell)."""
+    if len(value) > EXCERPT_CHARS:
+        return ""
     choices = [c for c in VOCABULARY.get(column, ()) if c]
     if column == "direction":
         words = value.replace(" and ", "-").replace("_", "-").replace(" ", "-").split("-")
@@ -126,7 +130,7 @@ def _cell_failures(layout: _Layout, text: Text) -> tuple[pd.DataFrame, pd.DataFr
         trial = text.trials.astype(str).where(text.trials.notna(), cells["trial"])
         keys = (cells["procedure"].astype(str) + " trial " + trial).loc[duplicated]
         first_index = keys.groupby(keys).transform(lambda s: s.index[0])
-        later = [(index, "trial", "duplicate", key, f"duplicate trial id: {key} is also on row "
+        later = [(index, "trial", "duplicate", key, f"duplicate trial id: {shown(key)} is also on row "
                   f"{text.lines[first_index[index] - text.offset]}; expected each trial id once per procedure")
                  for index, key in keys.items() if index != first_index[index]]
         failures = pd.concat([failures, pd.DataFrame(later, columns=FAILURE_COLUMNS)], ignore_index=True)
@@ -201,7 +205,7 @@ def _record_bound(data: TableData | Path) -> int:
         return len(data)
     if isinstance(data, Path):
         count = 1
-        with open(data, "rb") as fh:
+        with os.fdopen(open_regular(data), "rb") as fh:
             while block := fh.read(4 * CHUNK_BYTES):
                 count += block.count(b"\n")
         return count
@@ -349,6 +353,8 @@ def _check_table(data: TableData | Path, file: str, layout: _Layout, limits: Lim
             return _check_pieces(text_pieces(data, file, layout.columns, None), file, layout, limits)
     except Unreadable as err:
         return _Table(None, None, err.problems)
+    except NotRegularFile as err:  # swapped for a link or a FIFO after _check_file looked
+        return _Table(None, None, [_not_regular(file, err.kind, layout)])
 
 
 def _forces_layout(data: TableData, layout: str) -> _Layout:
@@ -411,10 +417,29 @@ class CheckedParticipant:
 
 
 def _check_file(path: Path, layout: _Layout, bounds: Limits) -> _Table:
+    """The checks of one file of a participant folder; a file that is not a regular one (a symbolic link, a FIFO,
+    a device) is refused by what it is, before anything opens it."""
+    kind = special_kind(path)
+    if kind is not None:
+        return _Table(None, None, [_not_regular(str(path), kind, layout)])
     if not path.is_file():
         return _Table(None, None, [Problem(str(path), None, None, f"missing file: expected {path.name} with "
                                                                   f"columns {','.join(layout.columns)}")])
     return _check_table(path, str(path), layout, bounds)
+
+
+def _not_regular(file: str, kind: str, layout: _Layout) -> Problem:
+    return Problem(file, None, None, f"{kind}: expected a regular file of CSV text with columns "
+                                     f"{','.join(layout.columns)}; it was not read")
+
+
+def special_file_problems(folder: str | Path) -> list[Problem]:
+    """One problem per file of a participant folder (``trials.csv``, ``forces.csv``) that exists but is not a
+    regular file, by name and without opening it: what a copy of the folder must refuse before it reads."""
+    folder = Path(folder)
+    layouts = ((TRIALS, _TRIALS_LAYOUT), (FORCES, FORCES_LAYOUTS["forces"]))
+    return [_not_regular(str(folder / name), kind, layout) for name, layout in layouts
+            if (kind := special_kind(folder / name)) is not None]
 
 
 def check_participant(folder: str | Path, *, duration: float | None = None,

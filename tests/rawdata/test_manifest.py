@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import DIGITIZED, tree_digest, valid_rows, write_participant
+from conftest import DIGITIZED, make_special, tree_digest, valid_rows, write_participant
 from forcelang.rawdata import MANIFEST, RawDataError, check_manifest, dataset_name, load_raw, validate_path
 from forcelang.rawdata.manifest import manifest_status, read_manifest
 
@@ -95,3 +95,17 @@ def test_dataset_name_is_the_path_in_the_project_never_a_machine_path(tmp_path, 
     assert dataset_name("data/raw") == "data/raw" and dataset_name("./data/raw/") == "data/raw"
     assert dataset_name(tmp_path / "data" / "raw") == "data/raw"
     assert dataset_name("/mnt/lab/recordings") == "recordings"
+
+
+def test_a_listed_file_replaced_by_a_fifo_or_link_is_named_and_not_read(raw, tmp_path, no_blocking):
+    (tmp_path / "secret").write_text("SECRET-LINE-4242\n")
+    make_special(raw / "p00" / "forces.csv", "fifo")
+    make_special(raw / "p01" / "trials.csv", "symlink", target=tmp_path / "secret")
+    problems = check_manifest(raw)
+    assert [(Path(p.file).relative_to(raw).as_posix(), p.message) for p in problems] == [
+        ("p00/forces.csv", "listed in SHA256SUMS but is a FIFO (named pipe): expected the regular file it lists; "
+                           "it was not read"),
+        ("p01/trials.csv", "listed in SHA256SUMS but is a symbolic link: expected the regular file it lists; "
+                           "it was not read")]
+    with pytest.raises(RawDataError, match="is a FIFO"):
+        load_raw(raw)

@@ -18,6 +18,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
+from conftest import SPECIAL_KINDS, make_special
 from forcelang.cli import app
 from forcelang.rawdata import pickle_import
 from forcelang.rawdata import RawDataError, import_pickles, load_raw, load_trial_pickle, validate_participant
@@ -329,3 +330,27 @@ def test_forces_as_lists_of_floats_and_float32_arrays_import(tmp_path):
     table, issues = load_raw(tmp_path / "raw")
     assert issues.empty and len(table) == 3
     np.testing.assert_array_equal(table.iloc[0]["fx"], force[1])
+
+
+@pytest.mark.parametrize("kind", ["symlink", "fifo"])
+def test_a_pickle_that_is_no_regular_file_is_refused_by_name_and_not_read(tmp_path, release, kind, no_blocking):
+    target = _dump(tmp_path / "elsewhere", "secret.pkl", _trial(5, 0, "", "up", ""))
+    bad = make_special(release / "5__0.pkl", kind, target=target)
+    with pytest.raises(RawDataError) as err:
+        import_pickles(release, tmp_path / "raw")
+    [problem] = err.value.problems
+    assert problem.file == str(bad)
+    assert problem.message == f"{SPECIAL_KINDS[kind]}: expected a trial pickle, a regular file; it was not read"
+    assert not (tmp_path / "raw").exists()
+
+
+def test_an_error_quoting_the_stream_is_bounded(tmp_path):
+    stream = io.BytesIO()
+    _Crafted(stream, (float, ("7" * 50_000 + "x",))).dump(_trial(0, 0, "", "left", "") | {"force": _MARK})
+    (tmp_path / "release").mkdir()
+    (tmp_path / "release" / "long.pkl").write_bytes(stream.getvalue())
+    with pytest.raises(RawDataError) as err:
+        import_pickles(tmp_path / "release", tmp_path / "raw")
+    [problem] = err.value.problems
+    assert problem.message.startswith("not a loadable trial pickle: ") and "(50" in problem.message
+    assert len(problem.message) < 320 and "7" * 201 not in problem.message

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import FORCES_HEADER, TRIALS_HEADER, valid_rows, write_participant
+from conftest import FORCES_HEADER, SPECIAL_KINDS, TRIALS_HEADER, make_special, valid_rows, write_participant
 from forcelang.rawdata import (
     Problem, RawDataError, load_raw, read_forces, read_participant, validate_forces, validate_participant,
 )
@@ -278,3 +278,38 @@ def test_skip_drops_the_implausible_trial_and_lists_it(tmp_path):
     assert list(table["trial"]) == [0, 2]
     assert issues[["trial", "row", "column"]].values.tolist() == [[1, 7, "fx"]]
     assert "implausible force" in issues["problem"].iloc[0]
+
+
+@pytest.mark.parametrize("kind", sorted(SPECIAL_KINDS))
+def test_a_file_that_is_no_regular_file_is_named_for_what_it_is_and_not_read(tmp_path, kind, no_blocking):
+    secret = tmp_path / "secret"
+    secret.write_text("SECRET-LINE-4242\n")
+    folder = write_participant(tmp_path / "raw" / "p00", *valid_rows(2, 3))
+    forces = make_special(folder / "forces.csv", kind, target=secret)
+    [problem] = validate_participant(folder)
+    assert (problem.file, problem.row, problem.column) == (str(forces), None, None)
+    assert problem.message == (f"{SPECIAL_KINDS[kind]}: expected a regular file of CSV text with columns "
+                               "procedure,trial,t,fx,fy,fz; it was not read")  # not "missing file"
+    with pytest.raises(RawDataError) as err:  # the ingest stage reads data/raw the same way
+        load_raw(tmp_path / "raw")
+    assert [p.message for p in err.value.problems] == [problem.message] and "SECRET" not in str(err.value)
+
+
+def test_a_long_cell_is_quoted_as_a_bounded_escaped_excerpt(tmp_path):
+    trials, forces = valid_rows(2, 3)
+    trials[1][3] = "q" * 5000 + "\x07"
+    folder = write_participant(tmp_path / "p00", trials, forces)
+    [problem] = validate_participant(folder)
+    assert problem.column == "modifier" and "found 'qqq" in problem.message
+    assert "q" * 81 not in problem.message and "... (5001 characters)" in problem.message
+    assert "\x07" not in problem.message and len(problem.message) < 250
+
+
+def test_a_first_line_that_names_no_column_is_one_problem(tmp_path):
+    folder = write_participant(tmp_path / "p00", *valid_rows(2, 3))
+    text = (folder / "forces.csv").read_text()
+    (folder / "forces.csv").write_text("root:x:0:0:root:/root:/bin/bash\n" + text.split("\n", 1)[1])
+    [problem] = validate_participant(folder)
+    assert (problem.row, problem.column) == (1, None)
+    assert problem.message == ("not a header line: expected the columns procedure,trial,t,fx,fy,fz, found "
+                               "'root:x:0:0:root:/root:/bin/bash'")
