@@ -18,12 +18,17 @@ The profile is the straight line from 0 to J(T) (``ramp``): ``linspace`` = ``J(T
 constant force); ``steps`` is that of the profiles the model was fitted on.
 
 Saved as ``model.skops`` (loaded with an allow-list of sklearn / numpy types, never arbitrary pickle) and
-``config.json`` (name, params, the binary vector, library versions).
+``config.json`` (name, params, the binary vector, library versions). The same fit writes the same bytes
+(:func:`reproducible_skops`), so a retrain that changed nothing registers no new MLflow version and leaves the
+stages downstream of the model unchanged for DVC.
 """
 
 from __future__ import annotations
 
+import io as _bytes_io
+import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Sequence
 
@@ -59,6 +64,65 @@ _TRUSTED_TYPES = frozenset(
         "builtins.NoneType",
     }
 )
+
+
+#: The date every member of a written ``model.skops`` carries: the earliest a zip entry can hold, as numpy's ``.npz``.
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+_SCHEMA = "schema.json"
+
+
+def reproducible_skops(data: bytes) -> bytes:
+    """The skops archive ``data`` (``skops.io.dumps``) rewritten so that equal content gives equal bytes.
+
+    skops names each saved object by its Python ``id()`` (every node's ``__id__`` in ``schema.json``, each array's
+    member ``<id>.npy``) and stamps every zip member with the time of the save, so two saves of one fit differ, and two
+    fits in two processes always do. Here each distinct id becomes its rank of first appearance in ``schema.json``
+    (1, 2, ...: skops memoizes only nonzero ids), arrays are renamed ``<rank>.npy`` to match, the schema keeps its
+    key order (a node shared by reference must still come first where skops reads it first), and the members are
+    written uncompressed, schema first, then in order of first reference, each with a fixed date and attributes.
+    Equal ids stay equal and distinct ones distinct, so shared references load as before, and the types the file
+    declares (what :meth:`SVMKNN.load` checks against its allow-list) are unchanged. Members the schema does not name
+    by ``file`` (none in what skops writes today) are kept under their names, after the others."""
+    with zipfile.ZipFile(_bytes_io.BytesIO(data)) as source:
+        schema = json.loads(source.read(_SCHEMA))
+        members = {name: source.read(name) for name in source.namelist() if name != _SCHEMA}
+    ranks: dict[int, int] = {}
+    renamed: dict[str, str] = {}
+
+    def rank(saved: int) -> int:
+        return ranks.setdefault(saved, len(ranks) + 1)
+
+    def rename(name: str) -> str:
+        if name not in renamed:
+            stem, dot, suffix = name.partition(".")
+            renamed[name] = f"{rank(int(stem))}{dot}{suffix}" if stem.isdigit() else name
+        return renamed[name]
+
+    def walk(node: object) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "__id__" and type(value) is int:
+                    node[key] = rank(value)
+                elif key == "file" and isinstance(value, str) and value in members:
+                    node[key] = rename(value)
+                else:
+                    walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+
+    walk(schema)
+    order = [*renamed, *sorted(set(members) - set(renamed))]
+    contents = [(_SCHEMA, json.dumps(schema, indent=2).encode())] + [(renamed.get(n, n), members[n]) for n in order]
+    if len({name for name, _ in contents}) != len(contents):  # a kept name equal to a new one: never overwrite
+        raise ValueError("model.skops: the archive's member names clash once renumbered")
+    out = _bytes_io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED) as target:
+        for name, content in contents:
+            info = zipfile.ZipInfo(name, date_time=_ZIP_DATE)
+            info.create_system, info.external_attr = 3, 0o644 << 16  # unix, rw-r--r--: not the saving OS's default
+            target.writestr(info, content)
+    return out.getvalue()
 
 
 def _fit_slot(x: np.ndarray, y: np.ndarray, *, C: float, gamma: str | float) -> SVC | int:
@@ -157,7 +221,7 @@ class SVMKNN(base.Translator):
         import skops.io  # 2.5 s to import: only where a model file is written or read
 
         with io.atomic_path(folder / _WEIGHTS) as tmp:
-            skops.io.dump(state, tmp)
+            tmp.write_bytes(reproducible_skops(skops.io.dumps(state)))
         base.save_config(self, folder, architecture="svm_knn", params=self.params, force_dim=self.force_dim_)
 
     @classmethod
