@@ -5,8 +5,8 @@ logged model names no path of the machine and pins versions PyPI holds.
 The project: a git repository holding the repository's params.yaml (packaged encoder, tracking on into a temp SQLite
 store) and two small participants in ``data/raw``, all committed; cwd there, no DVC environment. Its translator is
 an SVM_KNN fitted once on a small synthetic study; a DVC experiment is ``DVC_EXP_NAME`` in the environment with an
-edited params.yaml, as ``dvc exp run -n NAME -S ...`` runs a stage. Tests of the whole pipeline:
-tests/test_mlflow_model.py.
+edited params.yaml, as ``dvc exp run -n NAME -S ...`` runs a stage; ``stage_project`` adds what the train stage reads,
+to fit every declared model. Tests of the whole pipeline: tests/test_mlflow_model.py.
 """
 
 from __future__ import annotations
@@ -234,3 +234,63 @@ def test_the_logged_model_names_no_machine_path_and_pins_versions_pypi_holds(pro
     for env_file in ("python_env.yaml", "conda.yaml"):
         assert "+" not in (local / env_file).read_text()
     assert all("+" not in pin for pin in mlflow_model.requirements())
+
+
+@pytest.fixture
+def stage_project(project) -> dict:
+    """The committed project (module docstring) holding what ``python -m stages.train MODEL`` reads (profiles, index,
+    phrase table, reference scales of a small synthetic study), every neural model at 1 epoch; returns its params."""
+    import numpy as np
+    import pandas as pd
+
+    from conftest import synthetic_study
+    from forcelang import io, vocab
+    from forcelang.phrases import PhraseTable
+
+    params = copy.deepcopy(project)
+    for section in params.values():
+        if isinstance(section, dict) and "epochs" in section:
+            section["epochs"] = 1
+    paths = params["paths"]
+    impulse, phrases = synthetic_study(repeats=1)
+    io.save_npz(paths["profiles"], impulse=impulse, t=np.linspace(0, 4, 256),
+                force=np.zeros((len(impulse), 3, 256), np.float32))
+    io.write_parquet(paths["index"], pd.DataFrame({
+        "row": np.arange(len(phrases)), "participant": "p00", "procedure": "phrase_to_force",
+        "trial": np.arange(len(phrases)), "phrase": [vocab.phrase_text(*p) for p in phrases],
+        "modifier": [m for m, _ in phrases], "direction": [d for _, d in phrases], "scale": 1.0}))
+    vectors = np.random.default_rng(0).normal(size=(len(vocab.MVV_PHRASES), 16))
+    PhraseTable(phrases=vocab.MVV_PHRASES, vectors=vectors, model="random-16").save_npz(paths["phrase_embeddings"])
+    io.write_text(paths["norm_stats"], "participant,scale\np00,2.0\np01,3.0\n")
+    Path("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    return params
+
+
+def test_training_a_model_twice_registers_one_version_for_every_declared_model(stage_project, capsys):
+    """The train stage twice for every declared model, as ``dvc repro -f train_b@MODEL`` reruns it: first in this
+    process, then in a fresh one (other object ids, another clock, another hash seed), the stage's ``main`` for each
+    model in turn, as ``python -m stages.train MODEL`` calls it (one process for all: each costs ~10 s of imports).
+    One version per model, and model folders of the same bytes, so the round trip downstream of them is unchanged
+    for DVC too."""
+    import sys
+
+    from conftest import REPO, tree_digest
+    from forcelang.models import declared
+    from stages import train as train_stage
+
+    models, folder = list(declared(stage_project)), Path(stage_project["paths"]["models"])
+    for model in models:
+        train_stage.main(model)
+        assert f"(forcelang-{model} version 1)" in capsys.readouterr().out
+    first = tree_digest(folder)
+    script = f"from stages.train import main\nfor model in {models!r}:\n    main(model)\n"
+    done = subprocess.run([sys.executable, "-c", script], env={**os.environ, "PYTHONPATH": str(REPO)},
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, f"{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+    for model in models:
+        assert f"(forcelang-{model} version 1)" in done.stdout, done.stdout
+    assert tree_digest(folder) == first
+    client = registry()
+    for model in models:
+        found = client.search_model_versions(f"name = '{mlflow_model.registered_name(model)}'")
+        assert [str(v.version) for v in found] == ["1"], model
