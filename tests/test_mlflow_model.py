@@ -281,9 +281,12 @@ def test_translate_takes_a_model_uri_as_well_as_a_folder(project, tmp_path, monk
 @pytest.mark.slow
 def test_an_unchanged_retrain_adds_no_version_and_a_changed_one_does(project, monkeypatch, tmp_path):
     store = client(project)
-    sh("dvc", "repro", "-f", "train_s@DAE_S", cwd=project)  # same inputs, same weights (seeded): same model
-    assert [str(v.version) for v in store.search_model_versions("name = 'forcelang-DAE_S'")] == ["1"]
-    assert stage_runs(project, "train_s@DAE_S")[-1].data.tags["forcelang.model_version"] == "1"
+    for model, stage in (("DAE_S", "train_s@DAE_S"), ("SVM_KNN", "train_b@SVM_KNN")):
+        outs = yaml.safe_load((project / "dvc.lock").read_text())["stages"][stage]["outs"]
+        sh("dvc", "repro", "-f", stage, cwd=project)  # same inputs, same fit (seeded): same files, same model
+        assert [str(v.version) for v in store.search_model_versions(f"name = 'forcelang-{model}'")] == ["1"]
+        assert stage_runs(project, stage)[-1].data.tags["forcelang.model_version"] == "1"
+        assert yaml.safe_load((project / "dvc.lock").read_text())["stages"][stage]["outs"] == outs  # roundtrip: as is
     params = yaml.safe_load((project / "params.yaml").read_text())
     params["DAE_S"]["lr"] = 0.002
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
