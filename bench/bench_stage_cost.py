@@ -9,7 +9,8 @@ encoder. Then:
    the figure a user waits for;
 2. runs one stage of each kind again on its own (``python -m stages.X``, as DVC runs it), and splits its wall time
    into the imports (``python -X importtime``: torch, sentence-transformers, the rest), MLflow tracking (the run
-   with tracking on less the run with it off; its mlflow imports apart) and model logging (train stages:
+   with tracking on less the run with it off; the stage's tracking agent imports mlflow, not the stage) and model
+   logging (train stages:
    ``mlflow_models.log`` true less false). An evaluation stage run again finds every split in its checkpoints, so
    its row is the stage without its fits: the fixed cost alone;
 3. prints a table per stage kind and the whole protocol's seconds by kind (each kind times its number of stages).
@@ -64,7 +65,7 @@ KINDS = [
     ("report", "report", ["report"]),
 ]
 
-IMPORT_GROUPS = {"torch": "torch", "mlflow": "tracking", "sentence_transformers": "sbert"}
+IMPORT_GROUPS = {"torch": "torch", "sentence_transformers": "sbert"}
 
 
 def kind_of(stage: str) -> str:
@@ -144,13 +145,10 @@ def stage_cost(root: Path, args: list[str], params: dict, env: dict[str, str]) -
     wall_off, _ = run(command, root, env)
     _, imports_text = run([sys.executable, "-X", "importtime", *command[1:]], root, env)
     write_params(root, params)
-    wall_on, on_text = run([sys.executable, "-X", "importtime", *command[1:]], root, env)
     wall_on, _ = run(command, root, env)
     imports = import_seconds(imports_text)
-    tracking_imports = import_seconds(on_text)["tracking"]
     cost = {"wall": wall_on, "wall, tracking off": wall_off, "import torch": imports["torch"],
-            "import sbert": imports["sbert"], "import other": imports["other"],
-            "tracking": wall_on - wall_off, "of it mlflow imports": tracking_imports}
+            "import sbert": imports["sbert"], "import other": imports["other"], "tracking": wall_on - wall_off}
     if args[0] == "train":
         write_params(root, merge(params, {"mlflow_models": {"log": False}}))
         cost["model logging"] = wall_on - run(command, root, env)[0]
@@ -187,7 +185,7 @@ def main(
         rows = {kind: stage_cost(folder, args, params, env) for kind, _, args in KINDS}
         columns = sorted({c for row in rows.values() for c in row}, key=lambda c: list(
             ["wall", "wall, tracking off", "import torch", "import sbert", "import other", "tracking",
-             "of it mlflow imports", "model logging"]).index(c))
+             "model logging"]).index(c))
         print("\nseconds per stage (one stage of each kind, run on its own):\n")
         print("| kind | stages | " + " | ".join(columns) + " |")
         print("| --- | --- | " + " | ".join("---" for _ in columns) + " |")

@@ -37,20 +37,16 @@ import json
 import os
 import re
 import signal
-import socket
 import sys
 import threading
 import time
-import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
-CONFIG_TAG, KIND_TAG = "forcelang.config", "forcelang.kind"  # kind: pipeline | stage | nested
-HOST_TAG, PID_TAG = "forcelang.host", "forcelang.pid"  # the process that runs the run, to end it if it dies
-STORE_FILE, ARTIFACTS_DIR = "mlflow.db", "mlartifacts"
-# Fail fast against an unreachable server instead of MLflow's 7 retries and 120 s timeouts; a user's values win.
-HTTP_ENV_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "15"}
-DIGEST_CHARS = 16  # of the data fingerprint, as the MLflow dataset's digest (the store keeps at most 36)
+from forcelang.tracking_agent import (  # noqa: F401 (names the stages and their callers use from here)
+    ARTIFACTS_DIR, CONFIG_TAG, DIGEST_CHARS, HOST_TAG, KIND_TAG, PID_TAG, STORE_FILE, _masked, alive, failure,
+    flatten_params, owner, raw_dataset, sqlite_file)
+
 SQLITE_TIMEOUT_S = 30  # busy timeout of the default store, so a reader (the UI) never makes a stage hit a lock
 
 
@@ -60,11 +56,6 @@ class TrackingError(RuntimeError):
 
 class Terminated(BaseException):
     """SIGTERM arrived while a stage ran (a BaseException, like KeyboardInterrupt, so no ``except Exception`` eats it)."""
-
-
-def owner() -> dict[str, str]:
-    """The tags that name the process running a run (to end it if that process dies)."""
-    return {HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
 
 
 def _raise_terminated(signum: int, frame: Any) -> None:
@@ -106,23 +97,6 @@ def tracking_uri() -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{repo_root() / STORE_FILE}?timeout={SQLITE_TIMEOUT_S}"
 
 
-def sqlite_file(uri: str) -> Path | None:
-    """The database file of a ``sqlite:///`` tracking URI (relative to the working directory unless absolute), None
-    for any other store. MLflow creates a missing one on first use, even for a read."""
-    if not uri.startswith("sqlite:///"):
-        return None
-    return Path(uri.removeprefix("sqlite:///").split("?")[0])
-
-
-def flatten_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
-    """``{"DAE_B": {"latent_dim": 16}}`` -> ``{"DAE_B.latent_dim": "16"}``; lists stay one value."""
-    flat: dict[str, str] = {}
-    for key, value in params.items():
-        section = isinstance(value, Mapping) and value
-        flat.update(flatten_params(value, f"{prefix}{key}.") if section else {f"{prefix}{key}": str(value)})
-    return flat
-
-
 def select_params(params: Mapping[str, Any], keys: list[str] | None) -> dict[str, str]:
     """The flattened params under ``keys`` (sections or dotted keys); all of them when ``keys`` is None."""
     flat = flatten_params(params)
@@ -130,12 +104,6 @@ def select_params(params: Mapping[str, Any], keys: list[str] | None) -> dict[str
     if missing := [key for key, found in under.items() if not found]:
         raise KeyError(f"params.yaml has no key {missing[0]!r} (asked for by the stage's tracking keys)")
     return flat if keys is None else {k: v for found in under.values() for k, v in found.items()}
-
-
-def failure(exc: BaseException, uri: str) -> str:
-    """The one-line message of a failed store call: the store (credentials masked), the error's type and first line."""
-    detail = (str(exc).strip().splitlines() or [""])[0][:240]
-    return f"MLflow tracking failed (store {_masked(uri)}): {type(exc).__name__}: {detail}"
 
 
 class _Store:
@@ -229,10 +197,6 @@ class _Store:
             if self.config["on_error"] == "warn":
                 print(f"forcelang.tracking: {self.error}; the stage's outputs are written but not logged "
                       "(tracking.on_error: warn)", file=sys.stderr)
-
-
-def _masked(uri: str) -> str:
-    return re.sub(r"//[^/@]+@", "//***@", uri)
 
 
 def _script() -> str:
@@ -436,39 +400,3 @@ def _origin(params: Mapping[str, Any]) -> dict[str, Any]:
             "data_committed": bool(tracked) and changed == ""}
 
 
-def alive(pid: int) -> bool:
-    """Whether process ``pid`` of this host is running: not gone, and not a zombie (an agent whose stage died is
-    orphaned, and waits for whatever adopts it to reap it)."""
-    with contextlib.suppress(PermissionError):  # another user's process is alive too
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-    with contextlib.suppress(OSError, IndexError):  # /proc/PID/stat: "pid (name) state ..."; Linux only
-        if Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] == "Z":
-            return False
-    return pid > 0
-
-
-def raw_dataset(raw_dir: Path, fingerprint: Mapping[str, Any]) -> Any:
-    """The raw data as an MLflow dataset (the UI's Dataset column): named by its path in the project and its
-    participant count, that path as source (no machine path), the data fingerprint as digest, and the participants' ``trials.csv`` rows (with a
-    ``participant`` column) as its schema and profile. None when a trials.csv does not read (ingest reports it)."""
-    import pandas as pd
-    from mlflow.data.pandas_dataset import from_pandas
-
-    from forcelang.rawdata.manifest import dataset_name
-    from forcelang.rawdata.layout import TRIALS
-
-    participants = list(fingerprint["participants"])
-    try:
-        frames = [pd.read_csv(raw_dir / p / TRIALS, dtype=str, keep_default_na=False).assign(participant=p)
-                  for p in participants if (raw_dir / p / TRIALS).is_file()]
-    except (OSError, ValueError):
-        return None
-    table = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame({"participant": []})
-    with warnings.catch_warnings():  # MLflow registers its local-file source twice and warns that a path fits both
-        warnings.filterwarnings("ignore", message="The specified dataset source can be interpreted in multiple ways")
-        name = dataset_name(raw_dir)
-        return from_pandas(table, source=name, digest=str(fingerprint["sha256"])[:DIGEST_CHARS],
-                           name=f"{name} ({len(participants)} participants)")

@@ -11,6 +11,7 @@ import multiprocessing
 import os
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import textwrap
@@ -527,3 +528,64 @@ def test_log_translator_logs_nothing_when_mlflow_models_log_is_off_and_checks_it
     [train] = [r for r in all_runs(local_store) if r.info.run_name == "train@M"]
     assert "forcelang.model_uri" not in train.data.tags
     assert client_for(local_store).search_logged_models([train.info.experiment_id]) == []
+
+
+def run_stage_script(root: Path, name: str, uri: str, tmpdir: Path) -> subprocess.CompletedProcess:
+    env = {**stage_env(uri), "TMPDIR": str(tmpdir)}
+    return subprocess.run([sys.executable, "stage.py", name], cwd=root, env=env, capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_stages_share_one_agent_server_on_a_private_socket_and_log_as_themselves(tmp_path):
+    """Two stage processes, one agent server: its socket is the user's alone, each stage's runs carry the stage's
+    script and a session process of their own, and the stages import no mlflow."""
+    write_project(tmp_path)
+    uri, tmpdir = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}", tmp_path / "tmp"
+    tmpdir.mkdir()
+    (tmp_path / "store").mkdir()
+    for name in ("first", "second"):
+        done = run_stage_script(tmp_path, name, uri, tmpdir)
+        assert done.returncode == 0, done.stderr
+    folder = tmpdir / f"forcelang-{os.getuid()}"
+    [sock] = folder.glob("agent-*.sock")
+    assert stat.S_ISSOCK(sock.stat().st_mode) and stat.S_IMODE(sock.stat().st_mode) == 0o600
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+    runs = {r.info.run_name: r for r in all_runs(uri)}
+    assert {"first", "second", "in_distribution/first", "in_distribution/second"} <= set(runs)
+    for name in ("first", "second"):
+        assert runs[name].info.status == "FINISHED" and runs[name].data.metrics == {"n_items": 3.0}
+        assert runs[name].data.tags["mlflow.source.name"] == "stage.py"  # as the stage was started
+    assert runs["first"].data.tags[tracking.PID_TAG] != runs["second"].data.tags[tracking.PID_TAG]
+    code = "import sys, runpy; sys.argv = ['stage.py', 'third']; runpy.run_path('stage.py'); print('mlflow' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**stage_env(uri), "TMPDIR": str(tmpdir)})
+    assert done.stdout.strip() == "False", done.stderr
+    assert runs_named(uri, "third")
+
+
+def runs_named(uri: str, name: str) -> list:
+    return [r for r in all_runs(uri) if r.info.run_name == name]
+
+
+def test_without_a_private_folder_a_stage_starts_an_agent_of_its_own(tmp_path):
+    """A folder that others may write is no place for the server's socket: the stage's own agent logs instead."""
+    write_project(tmp_path)
+    uri, tmpdir = f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "tmp"
+    shared = tmpdir / f"forcelang-{os.getuid()}"
+    shared.mkdir(parents=True)
+    shared.chmod(0o777)
+    done = run_stage_script(tmp_path, "first", uri, tmpdir)
+    assert done.returncode == 0, done.stderr
+    assert list(shared.iterdir()) == []
+    [run] = runs_named(uri, "first")
+    assert run.info.status == "FINISHED" and run.data.metrics == {"n_items": 3.0}
+
+
+def test_the_agent_server_leaves_when_idle_and_removes_its_socket(tmp_path):
+    folder = tmp_path / "server"
+    folder.mkdir(mode=0o700)
+    path = folder / "agent-test.sock"
+    server = subprocess.Popen([sys.executable, "-m", "forcelang.tracking_agent", "--server", str(path), "0.5"],
+                              env=stage_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert server.wait(timeout=120) == 0, server.stderr.read()
+    assert not path.exists()
