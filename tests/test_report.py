@@ -120,3 +120,28 @@ def test_the_papers_values_stand_beside_this_runs_with_a_figure_per_published_se
     # the data by name: its path in the project, its size and the manifest's verdict; no machine path
     assert "- data: `data/raw` (2 participants, 6 profiles; 16 files match SHA256SUMS)" in readme
     assert str(REPO) not in readme
+
+
+def test_the_configuration_names_the_fits_of_this_runs_settings_and_models_only(reports, tmp_path):
+    """The configuration line says what precisions and devices the fits ran in, from the ``fits.json`` of each
+    setting and model of this run; an evaluation folder left from a setting or model the run no longer has (here
+    ``ood_direction``, and a model ``DAE_X``) does not leak into it."""
+    from conftest import REPO, repo_params
+
+    eval_dir = tmp_path / "eval"
+    for setting in SETTINGS:
+        for model in MODELS:
+            io.write_json(eval_dir / setting / model / "fits.json", {"precision": ["fp32"], "device": ["cpu"]})
+    for stale in (eval_dir / "ood_direction" / "DAE_B", eval_dir / "in_distribution" / "DAE_X"):
+        stale.mkdir(parents=True)
+        io.write_json(stale / "fits.json", {"precision": ["bf16"], "device": ["cuda"]})
+    params = repo_params()
+    params["data"]["raw_dir"] = str(REPO / "data" / "raw")
+    write_report(eval_dir=eval_dir, index_path=tmp_path / "index.parquet", profiles_path=tmp_path / "profiles.npz",
+                 out_dir=reports, settings=list(SETTINGS), models=MODELS, params=params,
+                 encoders={"phrase": "P", "metric": "M"})
+    lines = (reports / "README.md").read_text().splitlines()
+    [precision] = [line for line in lines if line.startswith("- training precision")]
+    [device] = [line for line in lines if line.startswith("- training device")]
+    assert precision.endswith("(the fits ran in fp32)") and device.endswith("(the fits ran on cpu)")
+    assert "bf16" not in precision and "cuda" not in device
