@@ -113,10 +113,15 @@ def server_folder() -> Path | None:
     return folder
 
 
+MAX_SOCKET_PATH = 103  # bytes of a Unix socket's path: 107 on Linux, 103 on macOS
+
+
 def server_path() -> Path | None:
-    """The socket of the agent server for this interpreter and this forcelang code."""
+    """The socket of the agent server for this interpreter and this forcelang code; None where the temporary
+    directory's path is too long for a socket's."""
     folder = server_folder()
-    return None if folder is None else folder / f"agent-{_code_key()}.sock"
+    path = None if folder is None else folder / f"agent-{_code_key()}.sock"
+    return path if path is not None and len(os.fsencode(path)) <= MAX_SOCKET_PATH else None
 
 
 def _server_socket() -> socket.socket | None:

@@ -9,11 +9,13 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import shutil
 import signal
 import socket
 import stat
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -536,12 +538,19 @@ def run_stage_script(root: Path, name: str, uri: str, tmpdir: Path) -> subproces
                           timeout=120)
 
 
-def test_stages_share_one_agent_server_on_a_private_socket_and_log_as_themselves(tmp_path):
+@pytest.fixture
+def short_tmpdir():
+    """A temporary directory with a short path (a Unix socket's path has at most 107 bytes)."""
+    folder = Path(tempfile.mkdtemp(prefix="fl-", dir="/tmp"))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_stages_share_one_agent_server_on_a_private_socket_and_log_as_themselves(tmp_path, short_tmpdir):
     """Two stage processes, one agent server: its socket is the user's alone, each stage's runs carry the stage's
     script and a session process of their own, and the stages import no mlflow."""
     write_project(tmp_path)
-    uri, tmpdir = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}", tmp_path / "tmp"
-    tmpdir.mkdir()
+    uri, tmpdir = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}", short_tmpdir
     (tmp_path / "store").mkdir()
     for name in ("first", "second"):
         done = run_stage_script(tmp_path, name, uri, tmpdir)
@@ -567,16 +576,20 @@ def runs_named(uri: str, name: str) -> list:
     return [r for r in all_runs(uri) if r.info.run_name == name]
 
 
-def test_without_a_private_folder_a_stage_starts_an_agent_of_its_own(tmp_path):
-    """A folder that others may write is no place for the server's socket: the stage's own agent logs instead."""
+@pytest.mark.parametrize("folder", ["shared", "too long"])
+def test_without_a_private_folder_a_stage_starts_an_agent_of_its_own(tmp_path, short_tmpdir, folder):
+    """A folder that others may write is no place for the server's socket, nor one whose path is too long for a
+    socket's: the stage's own agent logs instead."""
     write_project(tmp_path)
-    uri, tmpdir = f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "tmp"
-    shared = tmpdir / f"forcelang-{os.getuid()}"
-    shared.mkdir(parents=True)
-    shared.chmod(0o777)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    tmpdir = short_tmpdir if folder == "shared" else short_tmpdir / ("d" * 100)
+    private = tmpdir / f"forcelang-{os.getuid()}"
+    private.mkdir(parents=True, mode=0o700)
+    if folder == "shared":
+        private.chmod(0o777)
     done = run_stage_script(tmp_path, "first", uri, tmpdir)
     assert done.returncode == 0, done.stderr
-    assert list(shared.iterdir()) == []
+    assert list(private.iterdir()) == []
     [run] = runs_named(uri, "first")
     assert run.info.status == "FINISHED" and run.data.metrics == {"n_items": 3.0}
 
