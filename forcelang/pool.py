@@ -130,14 +130,25 @@ class Workers:
 
 
 @dataclass
-class LokyWorkers(Workers):
+class LocalWorkers(Workers):
+    """``slots`` processes on this machine, each capped at ``threads`` BLAS / OpenMP threads; with one slot, the
+    tasks run in the stage's process."""
+
     slots: int
     threads: int
 
     def imap_unordered(self, fn, tasks, shared=None):
         if self.slots == 1:
             yield from (fn(task, shared) for task in tasks)
-            return
+        else:
+            yield from self._in_processes(fn, tasks, shared)
+
+    def _in_processes(self, fn, tasks, shared):
+        raise NotImplementedError
+
+
+class LokyWorkers(LocalWorkers):
+    def _in_processes(self, fn, tasks, shared):
         from joblib import Parallel, delayed, parallel_config
 
         # inner_max_num_threads caps OpenMP/MKL/BLAS threads in each loky worker (env vars set before import).
@@ -146,15 +157,8 @@ class LokyWorkers(Workers):
                 delayed(fn)(task, shared) for task in tasks)
 
 
-@dataclass
-class ForkWorkers(Workers):
-    slots: int
-    threads: int
-
-    def imap_unordered(self, fn, tasks, shared=None):
-        if self.slots == 1:
-            yield from (fn(task, shared) for task in tasks)
-            return
+class ForkWorkers(LocalWorkers):
+    def _in_processes(self, fn, tasks, shared):
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
 

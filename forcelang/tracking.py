@@ -40,6 +40,7 @@ import signal
 import sys
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
@@ -104,6 +105,17 @@ def select_params(params: Mapping[str, Any], keys: list[str] | None) -> dict[str
     if missing := [key for key, found in under.items() if not found]:
         raise KeyError(f"params.yaml has no key {missing[0]!r} (asked for by the stage's tracking keys)")
     return flat if keys is None else {k: v for found in under.values() for k, v in found.items()}
+
+
+_WITH_CHANNEL: "weakref.WeakSet[_Store]" = weakref.WeakSet()  # the stores a forked child must let go of
+
+
+def _forget_channels() -> None:
+    for store in list(_WITH_CHANNEL):
+        store._forget()
+
+
+os.register_at_fork(after_in_child=_forget_channels)
 
 
 class _Store:
@@ -178,7 +190,7 @@ class _Store:
             except OSError as exc:
                 self._learn(failure(exc, self.uri))
                 return
-        os.register_at_fork(after_in_child=self._forget)
+        _WITH_CHANNEL.add(self)
 
     def _forget(self) -> None:
         """In a forked worker: let go of the agent's channel, so that only the stage can end its session."""

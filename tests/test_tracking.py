@@ -371,6 +371,10 @@ def test_runs_whose_agent_was_killed_too_are_marked_killed_by_the_next_stage(loc
     os.kill(agent, signal.SIGKILL)  # a crash of the machine, as far as the store can tell
     proc.kill()
     proc.wait(timeout=60)
+    for _ in range(600):  # a signal is delivered after os.kill returns
+        if not tracking.alive(agent):
+            break
+        time.sleep(0.05)
     assert statuses(local_store) == {"train": "RUNNING", "pipeline": "RUNNING"}
     run_stage("report", write_project_params(tmp_path))  # the next stage, another process's runs
     # the dead process's pipeline run is KILLED, and stays so when the next stage of its configuration joins it
