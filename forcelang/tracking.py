@@ -25,7 +25,7 @@ Endings: a stage that returns ends FINISHED, one that raises FAILED, one stopped
 killed outright (SIGKILL) leaves its agent to end its runs KILLED. A run whose agent died too (a crash of the
 machine, a kill of the whole process group) stays RUNNING in the store; every run records the host and pid of its
 agent (``forcelang.host``, ``forcelang.pid``), and the next stage on that host marks KILLED every RUNNING run whose
-process is gone.
+process is gone, and FAILED every logged model such a process left PENDING.
 
 A failing store prints one message to stderr and turns the remaining calls into no-ops (``tracking.on_error:
 warn``), or raises ``TrackingError`` after the stage's body (``fail``); the stage's own exceptions pass through

@@ -165,15 +165,34 @@ def start_run(mlflow: Any, name: str, tags: Mapping[str, str], params: Mapping[s
 
 
 def end_orphans(mlflow: Any) -> None:
-    """Mark KILLED the RUNNING runs of this host whose process is gone (killed outright, never ended)."""
-    import socket
+    """Mark KILLED the RUNNING runs of this host whose process is gone (killed outright, never ended), and FAILED the
+    logged models such a process left PENDING (killed, or out of disk, while it logged one: MLflow marks a model
+    FAILED itself only when ``log_model`` raises and the store can still be written), whatever its run's status now."""
+    from mlflow.entities import LoggedModelStatus
+    from mlflow.exceptions import MlflowException
 
     host, client = socket.gethostname(), mlflow.MlflowClient()
+
+    def dead(tags: Mapping[str, str]) -> bool:
+        pid = int(tags.get(PID_TAG, "0") or "0")
+        return tags.get(HOST_TAG) == host and pid != os.getpid() and not alive(pid)
+
     for run in mlflow.search_runs(filter_string=f"attributes.status = 'RUNNING' AND tags.`{HOST_TAG}` = '{host}'",
                                   search_all_experiments=True, output_format="list"):
-        pid = int(run.data.tags.get(PID_TAG, "0"))
-        if pid != os.getpid() and not alive(pid):
+        if dead(run.data.tags):
             client.set_terminated(run.info.run_id, "KILLED")
+    experiments = [e.experiment_id for e in mlflow.search_experiments()]
+    pending = mlflow.search_logged_models(experiment_ids=experiments, filter_string="status = 'PENDING'",
+                                          output_format="list") if experiments else []
+    for model in pending:
+        if not model.source_run_id:
+            continue
+        try:
+            tags = client.get_run(model.source_run_id).data.tags
+        except MlflowException:  # its run is gone for good: not one of ours to judge
+            continue
+        if dead(tags):
+            client.finalize_logged_model(model.model_id, LoggedModelStatus.FAILED)
 
 
 def log_dataset(mlflow: Any, raw_dir: str, fingerprint: Mapping[str, Any], context: str) -> None:

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import copy
 import os
+import socket
 import subprocess
+import sys
 import urllib.parse
 from pathlib import Path
 
@@ -239,6 +241,52 @@ def test_the_logged_model_names_no_machine_path_and_pins_versions_pypi_holds(pro
     for env_file in ("python_env.yaml", "conda.yaml"):
         assert "+" not in (local / env_file).read_text()
     assert all("+" not in pin for pin in mlflow_model.requirements())
+
+
+def dead_pid() -> int:
+    """The pid of a process that has exited and been reaped: an owner that is gone, as after ``kill -9``."""
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_the_next_stage_marks_failed_the_logged_models_a_dead_stage_left_pending(project):
+    """A stage killed (or out of disk) while it logged its model leaves the run RUNNING and the logged model
+    PENDING; the next stage's sweep ends the run KILLED and the model FAILED, also one whose run had ended already.
+    A model that a live process is logging stays PENDING, and ``@paper`` loads as before."""
+    from mlflow.entities import LoggedModelStatus
+
+    from forcelang.tracking import HOST_TAG, PID_TAG
+
+    client = registry()
+    train(project)
+    experiment_id = client.get_experiment_by_name("forcelang").experiment_id
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    try:
+        def owned_run(pid: int):
+            return client.create_run(experiment_id, run_name=f"train@{MODEL}",
+                                     tags={"forcelang.kind": "stage", HOST_TAG: socket.gethostname(),
+                                           PID_TAG: str(pid)})
+
+        killed, ended, logging = owned_run(dead_pid()), owned_run(dead_pid()), owned_run(live.pid)
+        client.set_terminated(ended.info.run_id, "FAILED")
+        pending = {name: client.create_logged_model(experiment_id, name=MODEL, source_run_id=run.info.run_id)
+                   for name, run in (("killed", killed), ("ended", ended), ("logging", logging))}
+        assert {m.status for m in pending.values()} == {LoggedModelStatus.PENDING}
+
+        again = train(project)  # the next stage (dvc repro -f train@SVM_KNN): its tracking sweeps first
+        assert again["version"] == 1 and again["alias"] == "paper"
+        status = {name: client.get_logged_model(m.model_id).status for name, m in pending.items()}
+        assert status == {"killed": LoggedModelStatus.FAILED, "ended": LoggedModelStatus.FAILED,
+                          "logging": LoggedModelStatus.PENDING}
+        assert client.get_run(killed.info.run_id).info.status == "KILLED"
+        assert client.get_run(ended.info.run_id).info.status == "FAILED"
+        assert client.get_run(logging.info.run_id).info.status == "RUNNING"
+    finally:
+        live.kill()
+        live.wait()
+    language = mlflow_model.load_language(f"models:/{NAME}@paper", tracking_uri=os.environ["MLFLOW_TRACKING_URI"])
+    assert language.params["translate"] == project["translate"]
 
 
 @pytest.fixture
