@@ -1,6 +1,7 @@
 """The ``forcelang`` command: raw data in, trained translators out, and the tools around the pipeline.
 
-Commands: simulate, validate, import-pickles, add-participant, translate, describe, serve, fetch-sbert, exp-args.
+Commands: simulate, validate, import-pickles, add-participant, translate, describe, serve, fetch-sbert, exp-args,
+reroot-store.
 
 User errors (a bad file, a missing model, no project here) end as one line per problem on stderr, ``error: ...``
 saying what is wrong, where, and what to do, and exit code 1 (2 for usage errors, as click has it); only a bug
@@ -228,7 +229,8 @@ MODEL_HELP = ("A model name under --models-dir, or an MLflow model URI: models:/
 
 def existing_store(model: str) -> str:
     """The tracking URI that ``model`` (an MLflow model URI) is read from, checked before MLflow is touched: MLflow
-    would create ``./mlflow.db`` outside a project, or any missing SQLite store, just to read from it."""
+    would create ``./mlflow.db`` outside a project, or any missing SQLite store, just to read from it. A SQLite
+    store recorded in another folder is re-rooted (:mod:`forcelang.tracking_store`)."""
     from forcelang.tracking import find_repo_root, sqlite_file, tracking_uri
 
     given = bool(os.environ.get("MLFLOW_TRACKING_URI"))
@@ -241,6 +243,10 @@ def existing_store(model: str) -> str:
         where = "MLFLOW_TRACKING_URI's" if given else "the project's"
         raise UserError(f"{model}: {where} MLflow store {store.absolute()} does not exist; `dvc repro` with "
                         "tracking on creates it and registers forcelang-<MODEL>")
+    if store is not None:  # a moved or copied project's store reads its own folder's artifacts
+        from forcelang.tracking_store import follow_move_or_warn
+
+        follow_move_or_warn(store)
     return uri
 
 
@@ -399,6 +405,41 @@ def serve(
     typer.echo(f"serving {uri} on http://{host}:{port}/invocations", err=True)
     os.execve(mlflow, [mlflow, "models", "serve", "-m", uri, "--env-manager", "local", "--host", host,
                        "-p", str(port)], env)
+
+
+@app.command("reroot-store", cls=_Command)
+def reroot_store() -> None:
+    """Point a moved or copied project's MLflow store at its own folder.
+
+    MLflow records each artifact location in mlflow.db as an absolute path. This rewrites those under the folder
+    the store was recorded in to the same place under the folder that holds mlflow.db now, so that the store reads
+    its artifacts there and writes new ones there. Every stage, translate, describe and serve with an MLflow --model
+    and make mlflow-ui do it on their own; run it before opening a moved or copied store with MLflow itself (mlflow
+    ui, a notebook). The store: the SQLite store MLFLOW_TRACKING_URI names, else the project's mlflow.db.
+    """
+    import sqlite3
+
+    from forcelang.tracking import find_repo_root, sqlite_file, tracking_uri
+    from forcelang.tracking_store import follow_move
+
+    given = bool(os.environ.get("MLFLOW_TRACKING_URI"))
+    if not given and find_repo_root() is None:
+        raise UserError(f"no forcelang project here (no dvc.yaml in {Path.cwd()} or above) and MLFLOW_TRACKING_URI "
+                        "is not set: run in the project, or set MLFLOW_TRACKING_URI to the SQLite store to re-root")
+    uri = tracking_uri()
+    store = sqlite_file(uri)
+    if store is None:
+        raise UserError(f"MLFLOW_TRACKING_URI={uri} is not a SQLite store: a tracking server keeps its own artifact "
+                        "root, there is nothing to re-root")
+    if not store.is_file():
+        raise UserError(f"the MLflow store {store.absolute()} does not exist: nothing to re-root")
+    try:
+        move = follow_move(store)
+    except (sqlite3.Error, OSError) as err:
+        raise UserError(f"the MLflow store {store.absolute()} cannot be re-rooted ({type(err).__name__}: {err}); "
+                        "make it and its folder writable") from None
+    typer.echo(move.message() if move else f"forcelang: the MLflow store {store.absolute()} points into its own "
+                                           "folder already; nothing to rewrite")
 
 
 def main(argv: Optional[List[str]] = None) -> None:

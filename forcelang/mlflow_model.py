@@ -459,7 +459,13 @@ def load_language(uri: str, *, tracking_uri: str | None = None) -> "ForceLanguag
     """The :class:`ForceLanguage` of the logged or registered model ``uri`` (``models:/forcelang-DAE_S@paper``,
     ``models:/forcelang-DAE_S/latest``, ``models:/forcelang-DAE_S/3``, ``runs:/<run>/DAE_S``), from the store
     ``tracking_uri`` (default: MLflow's own resolution, ``MLFLOW_TRACKING_URI``); the process's MLflow URIs are as
-    before afterwards."""
+    before afterwards. A SQLite store recorded in another folder (a moved or copied project) is re-rooted first
+    (:func:`forcelang.tracking_store.follow_move_or_warn`)."""
+    from forcelang.tracking_store import follow_move_or_warn
+
+    store = tracking_uri or mlflow.get_tracking_uri()
+    if store.startswith("sqlite:///"):
+        follow_move_or_warn(store.removeprefix("sqlite:///").split("?")[0])
     with _store(tracking_uri):
         loaded = mlflow.pyfunc.load_model(uri)
     wrapped = loaded.unwrap_python_model()

@@ -27,6 +27,10 @@ machine, a kill of the whole process group) stays RUNNING in the store; every ru
 agent (``forcelang.host``, ``forcelang.pid``), and the next stage on that host marks KILLED every RUNNING run whose
 process is gone, and FAILED every logged model such a process left PENDING.
 
+A moved or copied project: before its first call, a stage re-roots a SQLite store that was recorded in another
+folder (:mod:`forcelang.tracking_store`), so that it reads and writes artifacts in its own folder, never in the one
+it was copied from.
+
 A failing store prints one message to stderr and turns the remaining calls into no-ops (``tracking.on_error:
 warn``), or raises ``TrackingError`` after the stage's body (``fail``); the stage's own exceptions pass through
 unchanged. With tracking off there is no agent, and nothing imports mlflow.
@@ -37,6 +41,7 @@ import json
 import os
 import re
 import signal
+import sqlite3
 import sys
 import threading
 import time
@@ -47,6 +52,7 @@ from typing import Any, Callable, Iterator, Mapping
 from forcelang.tracking_agent import (  # noqa: F401 (names the stages and their callers use from here)
     ARTIFACTS_DIR, CONFIG_TAG, DIGEST_CHARS, HOST_TAG, KIND_TAG, PID_TAG, STORE_FILE, _masked, alive, failure,
     flatten_params, owner, raw_dataset, sqlite_file)
+from forcelang.tracking_store import follow_move
 
 SQLITE_TIMEOUT_S = 30  # busy timeout of the default store, so a reader (the UI) never makes a stage hit a lock
 
@@ -175,6 +181,10 @@ class _Store:
     def _start(self) -> None:
         global _EARLY
         early, _EARLY = _EARLY, None
+        if not self._follow_move():
+            if early is not None:
+                early.close()
+            return
         if early is not None and (early.on_error, early.uri) == (self.config["on_error"], self.uri):
             self._channel = early  # opened with the process (start_early), for this store
         elif early is not None:
@@ -191,6 +201,22 @@ class _Store:
                 self._learn(failure(exc, self.uri))
                 return
         _WITH_CHANNEL.add(self)
+
+    def _follow_move(self) -> bool:
+        """Re-root a SQLite store that was recorded in another folder (:mod:`forcelang.tracking_store`) before
+        anything is logged, so that a moved or copied project logs into its own folder; False when the store cannot
+        be checked or written (:attr:`error`): then nothing is logged, least of all into the folder it came from."""
+        db = sqlite_file(self.uri)
+        if db is None:
+            return True
+        try:
+            move = follow_move(db)
+        except (sqlite3.Error, OSError) as exc:
+            self._learn(failure(exc, self.uri))
+            return False
+        if move is not None:
+            print(move.message(), file=sys.stderr)
+        return True
 
     def _forget(self) -> None:
         """In a forked worker: let go of the agent's channel, so that only the stage can end its session."""

@@ -36,9 +36,11 @@ import warnings
 from pathlib import Path
 from typing import IO, Any, Callable, Iterable, Mapping
 
+from forcelang.tracking_store import ARTIFACTS_DIR
+
 CONFIG_TAG, KIND_TAG = "forcelang.config", "forcelang.kind"  # kind: pipeline | stage | nested
 HOST_TAG, PID_TAG = "forcelang.host", "forcelang.pid"  # the process that runs the run, to end it if it dies
-STORE_FILE, ARTIFACTS_DIR = "mlflow.db", "mlartifacts"
+STORE_FILE = "mlflow.db"  # the project's store, beside its ARTIFACTS_DIR
 # Fail fast against an unreachable server instead of MLflow's 7 retries and 120 s timeouts; a user's values win.
 HTTP_ENV_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "15"}
 DIGEST_CHARS = 16  # of the data fingerprint, as the MLflow dataset's digest (the store keeps at most 36)
@@ -123,7 +125,7 @@ def open_parent(mlflow: Any, experiment: str, params: Mapping[str, Any], stage: 
     from mlflow.tracking.context.registry import resolve_tags
 
     if mlflow.get_experiment_by_name(experiment) is None and mlflow.get_tracking_uri().startswith("sqlite:///"):
-        db_folder = sqlite_file(mlflow.get_tracking_uri()).parent  # a server decides its own artifact root
+        db_folder = sqlite_file(mlflow.get_tracking_uri()).absolute().parent  # a server decides its own root
         mlflow.create_experiment(experiment, (db_folder / ARTIFACTS_DIR / re.sub(r"\W", "_", experiment)).as_uri())
     experiment_id = mlflow.set_experiment(experiment).experiment_id
     end_orphans(mlflow)

@@ -14,6 +14,7 @@ from pathlib import Path
 import typer
 
 from forcelang.tracking import ARTIFACTS_DIR, STORE_FILE, repo_root
+from forcelang.tracking_store import follow_move_or_warn
 
 
 def server_command(*, root: Path, host: str = "127.0.0.1", port: int = 5000, workers: int = 1) -> list[str]:
@@ -40,6 +41,7 @@ def serve(
     """Serve the MLflow UI on this repository's tracking store; the server takes this process over."""
     root = repo_root()
     (root / ARTIFACTS_DIR).mkdir(exist_ok=True)
+    follow_move_or_warn(root / STORE_FILE)  # a moved or copied project: its own folder's artifacts
     if os.environ.get("MLFLOW_TRACKING_URI"):
         typer.echo(f"note: MLFLOW_TRACKING_URI={os.environ['MLFLOW_TRACKING_URI']} is set, so stages log there, "
                    f"not to this UI's store {root / STORE_FILE}", err=True)

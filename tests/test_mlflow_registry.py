@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -287,6 +288,100 @@ def test_the_next_stage_marks_failed_the_logged_models_a_dead_stage_left_pending
         live.wait()
     language = mlflow_model.load_language(f"models:/{NAME}@paper", tracking_uri=os.environ["MLFLOW_TRACKING_URI"])
     assert language.params["translate"] == project["translate"]
+
+
+@pytest.fixture
+def own_store(project, monkeypatch) -> Path:
+    """The committed project (module docstring) with its store inside it, ``mlflow.db`` and ``mlartifacts/`` as a
+    ``dvc repro`` keeps them, ``forcelang-SVM_KNN@paper`` registered there; returns the project folder."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
+    Path("dvc.yaml").write_text("stages: {}\n")  # a project's root: its store is <root>/mlflow.db
+    assert train(project)["alias"] == "paper"
+    os.environ.pop("MLFLOW_TRACKING_URI", None)  # set by mlflow.set_tracking_uri in this process's own agent
+    assert (Path.cwd() / "mlflow.db").is_file() and (Path.cwd() / "mlartifacts").is_dir()
+    return Path.cwd()
+
+
+def local_locations(folder: Path) -> list[Path]:
+    """The local artifact locations the store ``folder/mlflow.db`` records, as paths."""
+    from forcelang.tracking_store import _local_path, locations
+
+    return [path for loc in locations(folder / "mlflow.db") if (path := _local_path(loc)) is not None]
+
+
+def logs_into(folder: Path, params: dict) -> None:
+    """A train stage (its model) and a stage with a file artifact run in ``folder``: what they log is inside it."""
+    from mlflow import MlflowClient
+
+    os.chdir(folder)
+    logged = train(params)
+    Path("note.txt").write_text("logged here")
+    with stage_run("report", params, keys=["data"]) as run:
+        run.log_artifact("note.txt")
+        run_id = run.run_id
+    os.environ.pop("MLFLOW_TRACKING_URI", None)
+    uri = f"sqlite:///{folder / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri, registry_uri=uri)
+    model = Path(urllib.parse.urlparse(client.get_logged_model(logged["model_uri"].removeprefix("models:/"))
+                                       .artifact_location).path)
+    artifacts = Path(urllib.parse.urlparse(client.get_run(run_id).info.artifact_uri).path)
+    assert model.is_relative_to(folder / "mlartifacts") and (model / "MLmodel").is_file()
+    assert artifacts.is_relative_to(folder / "mlartifacts") and (artifacts / "note.txt").is_file()
+    assert all(path.is_relative_to(folder) for path in local_locations(folder)), local_locations(folder)
+
+
+def test_a_moved_project_loads_its_models_and_logs_into_its_new_folder(own_store, project, tmp_path, monkeypatch,
+                                                                       capsys):
+    """Moved once, the first load re-roots the store; moved again, ``forcelang reroot-store`` does; a stage then
+    logs into the folder where the project is now."""
+    from typer.testing import CliRunner
+
+    from forcelang.cli import app
+
+    moved = tmp_path / "moved" / "project"
+    moved.parent.mkdir()
+    own_store.rename(moved)
+    monkeypatch.chdir(moved)
+    language = mlflow_model.load_language(f"models:/{NAME}@paper", tracking_uri=f"sqlite:///{moved / 'mlflow.db'}")
+    assert language.params["translate"] == project["translate"]
+    assert f"was recorded in {own_store} (the project was moved or copied)" in capsys.readouterr().err
+    assert local_locations(moved) and all(path.is_relative_to(moved) for path in local_locations(moved))
+
+    again = tmp_path / "again"
+    moved.rename(again)
+    monkeypatch.chdir(again)
+    result = CliRunner().invoke(app, ["reroot-store"])
+    assert result.exit_code == 0 and f"was recorded in {moved} " in result.output, result.output
+    assert "points into its own folder already" in CliRunner().invoke(app, ["reroot-store"]).output
+    assert mlflow_model.load_language(f"models:/{NAME}@paper", tracking_uri=f"sqlite:///{again / 'mlflow.db'}")
+    logs_into(again, project)
+
+
+def test_a_copied_project_reads_and_writes_its_own_folder_never_the_original(own_store, project, tmp_path,
+                                                                              monkeypatch, capsys):
+    """The store reached through a symbolic link stays as it is (the same folder); a copy re-roots at its first
+    stage, which logs into the copy, and loads its models from there; the original is not touched: the same files
+    with the same sizes and times, its store still pointing into itself."""
+    from forcelang.tracking_store import follow_move
+
+    link = tmp_path / "link"
+    link.symlink_to(own_store)
+    recorded = local_locations(own_store)
+    assert follow_move(link / "mlflow.db") is None and local_locations(own_store) == recorded
+
+    def listing(folder: Path) -> dict[str, tuple[int, int]]:
+        return {p.relative_to(folder).as_posix(): (p.lstat().st_size, p.lstat().st_mtime_ns)
+                for p in [folder, *folder.rglob("*")]}
+
+    copy = tmp_path / "copy"
+    shutil.copytree(own_store, copy, symlinks=True)
+    before = listing(own_store)
+    logs_into(copy, project)
+    assert f"was recorded in {own_store} (the project was moved or copied)" in capsys.readouterr().err
+    language = mlflow_model.load_language(f"models:/{NAME}@paper", tracking_uri=f"sqlite:///{copy / 'mlflow.db'}")
+    assert language.params["translate"] == project["translate"]
+    assert listing(own_store) == before
+    assert local_locations(own_store) == recorded and all(p.is_relative_to(own_store) for p in recorded)
 
 
 @pytest.fixture
