@@ -102,6 +102,21 @@ DAE_S:
   margin_sign: -1.0
   seed: 0
 
+# Beyond the paper (on by choice: params/beyond.yaml declares it; docs/variants.md, "AXIS_X"). Not one of the
+# paper's models: it uses the axis convention (+x right, +y forward, +z up) and the words' SBERT similarity.
+AXIS_X:
+  direction_code: both           # axes: a direction is its six half-axes, so an unseen compound is built from its words
+                                 # | labels: one-hot over the training directions (the binary models' view) | both:
+                                 # the axes plus each training direction's own offset
+  decode: mbr                    # mbr: the word of highest expected SBERT similarity under the posterior | argmax
+  unseen_modifier: similar       # similar: a held-out modifier reads as the trained modifiers it resembles | none
+  profile_fit: split             # joint: one ridge on the raw profiles | split: direction and shape fitted at unit size
+  alpha: 1.0                     # ridge penalty of phrase -> force
+  C: 1.0                         # inverse penalty of the modifier's logistic regression (force -> phrase)
+  modifier_temperature: 0.1      # softmax temperature over SBERT similarities, for a held-out modifier
+  direction_temperature: 0.05    # softmax temperature over cosines of J(T) with the MVV directions (axes)
+  posterior_temperature: 2.0     # the modifier classifier's logits are divided by this before decoding (> 1: flatter)
+
 train:
   threads: 1                     # torch threads per training process
   precision: fp32                # fp32 (faithful) | bf16 (matmuls in bfloat16 autocast, fp32 master weights) | auto (bf16
