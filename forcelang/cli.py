@@ -345,12 +345,23 @@ def exp_args(
 ) -> None:
     """Print the dvc exp run flags that set a params YAML file.
 
-    Each value in FILE becomes one -S key=value flag, for example:
+    Each value in FILE becomes one -S key=value flag; a key that params.yaml in the working directory lacks (a
+    model the file declares, for example) becomes -S ++key=value, which adds it. For example:
 
     \b
       dvc exp run -n improvements $(forcelang exp-args params/improvements.yaml)
     """
     import yaml
+
+    current = yaml.safe_load(Path("params.yaml").read_text(encoding="utf-8")) if Path("params.yaml").is_file() else None
+
+    def present(key: str) -> bool:
+        node = current
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return False
+            node = node[part]
+        return True
 
     def flags(prefix: str, value) -> list[str]:
         if isinstance(value, dict):
@@ -362,7 +373,7 @@ def exp_args(
             text = yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
         if any(c.isspace() for c in text):
             raise UserError(f"{file}: {prefix} = {text!r} holds a space; set it with -S by hand")
-        return ["-S", f"{prefix}={text}"]
+        return ["-S", f"{'' if current is None or present(prefix) else '++'}{prefix}={text}"]
 
     try:
         values = yaml.safe_load(file.read_text(encoding="utf-8")) or {}
