@@ -7,7 +7,7 @@ PORT   ?= 5000
 export PATH := $(BIN):$(PATH)
 
 MPNET  := .sbert/all-mpnet-base-v2/config.json
-.PHONY: install sbert browser test test-fast repro repro-quick repro-improvements bench mlflow-ui ui-screenshots serve clean
+.PHONY: install sbert browser test test-fast repro repro-quick repro-improvements repro-beyond bench mlflow-ui ui-screenshots serve clean
 
 install: $(STAMP)
 
@@ -65,6 +65,13 @@ repro-quick: install
 repro-improvements: install
 	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
 	$(BIN)/dvc exp run -n improvements $$($(BIN)/forcelang exp-args params/improvements.yaml)
+
+# AXIS_X beside the paper's five on the full protocol with leave-one-participant-out (params/beyond.yaml), as the
+# DVC experiment `beyond`; `python -m bench.beyond_paper table reports/eval --model AXIS_X` then compares them
+# (docs/results-digitized/beyond-the-paper.md). Every stage the baseline ran is restored from DVC's run-cache.
+repro-beyond: install
+	@if $(NEEDS_MPNET); then $(MAKE) --no-print-directory sbert; fi
+	$(BIN)/dvc exp run -n beyond $$($(BIN)/forcelang exp-args params/beyond.yaml)
 
 # The figures of docs/performance.md (bench_grid needs a run's data/processed: `dvc repro embed embed_words` first).
 bench: install

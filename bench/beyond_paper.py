@@ -19,6 +19,7 @@ An evaluation folder is ``paths.eval`` (``<setting>/<MODEL>/splits.parquet`` per
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 from typing import List, Optional
 
@@ -57,6 +58,7 @@ def read_experiment(rev: str, model: str, settings: List[str], eval_dir: str) ->
                 tables.append(pd.read_parquet(f))
         except (FileNotFoundError, PathMissingError):  # a setting that experiment did not evaluate
             continue
+    gc.collect()  # dvc.api's git objects close now, not in a noisy __del__ at interpreter shutdown
     if not tables:
         raise SystemExit(f"{rev}: no {eval_dir}/<setting>/{model}/splits.parquet in that experiment")
     return pd.concat(tables, ignore_index=True)

@@ -223,6 +223,19 @@ def test_exp_args_of_a_bad_file_is_one_line(tmp_path, text, facts):
     _one_line(_run("exp-args", str(bad)), 1, str(bad), *facts)
 
 
+def test_exp_args_adds_the_keys_params_yaml_lacks(tmp_path, monkeypatch):
+    """A model the file declares is new to params.yaml: DVC's `-S key=value` refuses a key that is not there,
+    `++key=value` adds it; the keys params.yaml has are set plainly."""
+    (tmp_path / "params.yaml").write_text("models:\n  sbert: {DAE_S: dae}\neval: {settings: [loso]}\n")
+    overlay = tmp_path / "beyond.yaml"
+    overlay.write_text("models:\n  sbert: {DAE_S: dae, AXIS_X: axis}\neval: {settings: [loso, ood_modifier]}\n")
+    monkeypatch.chdir(tmp_path)
+    result = _run("exp-args", str(overlay))
+    assert result.exit_code == 0, result.output
+    assert result.stdout.split() == ["-S", "models.sbert.DAE_S=dae", "-S", "++models.sbert.AXIS_X=axis",
+                                     "-S", "eval.settings=[loso,ood_modifier]"]
+
+
 def test_a_bug_is_not_a_user_error():
     assert user_error_lines(ZeroDivisionError("x")) is None
     assert user_error_lines(FileNotFoundError("models/X: no trained model")) == ["error: models/X: no trained model"]

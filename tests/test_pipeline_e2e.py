@@ -3,7 +3,8 @@ exactly the DAE_S evaluations, train_s@DAE_S and what follows.
 
 The study is run with params a user changes: profiles of 128 steps over 3.5 s (not the paper's 256 over 4 s), and
 a sixth model, ``DAE_B_SMALL``, added as ``docs/architecture.md`` says (one line under ``models``, one params
-section), so every stage derives its dimensions and its model list from the params.
+section), so every stage derives its dimensions and its model list from the params; and AXIS_X, declared as
+params/beyond.yaml declares it.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from conftest import copy_project, with_packaged_encoder
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
-MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_B_SMALL", "DAE_S"]  # the report's order (architecture, B, S)
+MODELS = ["SVM_KNN", "DMLP_B", "DMLP_S", "DAE_B", "DAE_B_SMALL", "DAE_S", "AXIS_X"]  # the report's order
+NEURAL = ["DMLP_B", "DMLP_S", "DAE_B", "DAE_B_SMALL", "DAE_S"]
 STEPS, DURATION = 128, 3.5
 SETTINGS = ["in_distribution", "ood_modifier", "ood_direction", "loso"]
 
@@ -57,8 +59,9 @@ def project(tmp_path_factory) -> Path:
     params = with_packaged_encoder(yaml.safe_load((root / "params.yaml").read_text()))
     params["models"]["binary"]["DAE_B_SMALL"] = "dae"
     params["DAE_B_SMALL"] = {**params["DAE_B"], "hidden": [32], "latent_dim": 4}
+    params["models"]["sbert"]["AXIS_X"] = "axis"
     params["preprocess"].update(steps=STEPS, duration=DURATION)
-    for model in MODELS[1:]:
+    for model in NEURAL:
         params[model]["epochs"] = 3
     params["eval"].update(settings=SETTINGS, workers=1)
     params["eval"]["in_distribution"]["seeds"] = 2
@@ -112,13 +115,13 @@ def test_repro_writes_every_output(project):
 
 
 def test_one_settings_params_rerun_only_that_setting(project):
-    """Splits are one file per setting: a third in-distribution seed reruns that setting's splits, its six
+    """Splits are one file per setting: a third in-distribution seed reruns that setting's splits, its seven
     evaluations and the report, and leaves the OOD and loso stages and the trained models alone."""
     params = yaml.safe_load((project / "params.yaml").read_text())
     params["eval"]["in_distribution"]["seeds"] = 3
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     evaluations = {f"evaluate_b@in_distribution-{m}" for m in ("SVM_KNN", "DMLP_B", "DAE_B", "DAE_B_SMALL")} | {
-        f"evaluate_s@in_distribution-{m}" for m in ("DMLP_S", "DAE_S")}
+        f"evaluate_s@in_distribution-{m}" for m in ("DMLP_S", "DAE_S", "AXIS_X")}
     assert stages_run(sh("dvc", "repro", cwd=project)) == {"splits@in_distribution", "report"} | evaluations
     results = pd.read_parquet(project / "reports" / "results.parquet")
     assert results[results.setting == "in_distribution"]["split"].nunique() == 3

@@ -40,6 +40,9 @@ NOT_RUN = {
     "make test": "this is the test suite",
     "make repro-quick": "the quick protocol takes minutes more; the fixture's run covers every stage",
     "python -m bench.bench_commands": "a benchmark, not a step of the user's loop",
+    "make repro-beyond": "the full protocol with loso takes hours; AXIS_X through the pipeline is "
+                         "tests/test_pipeline_e2e.py's, the params file's flags tests/test_cli.py's",
+    "python -m bench.beyond_paper table reports/eval --model AXIS_X": "it reads the evaluations of `make repro-beyond`",
 }
 #: Lines that start a server: what must answer before it is stopped.
 SERVERS = {"make mlflow-ui": "/health", "forcelang serve": "/ping"}
