@@ -7,6 +7,10 @@ Student-t 95% interval over the splits both ran, whether the candidate's mean is
 the paper's published values for the cell beside the candidate's distance from it:
 
     python -m bench.beyond_paper table reports/eval --model AXIS_X --out table.md
+    python -m bench.beyond_paper table reports/eval --model AXIS_X --reference docs/results-digitized/metrics.json
+
+``--reference``: the best of the five per cell is taken from that run's means (a full run of the five), and paired
+with this run's splits of that model where they were evaluated here (a row says when they were not).
 
 ``ablation``: the candidate's per-split means in several DVC experiments (read from each experiment's commit with
 ``dvc.api``), each against a base experiment: one row per experiment, each cell its mean and the paired
@@ -76,25 +80,35 @@ def paired(a: pd.DataFrame, b: pd.DataFrame) -> tuple[int, float, float, float]:
     return len(both), diff, lo, hi
 
 
-def against_best(results: pd.DataFrame, model: str, published: pd.DataFrame | None) -> pd.DataFrame:
-    """One row per (setting, metric) where ``model`` and at least one of the paper's five were evaluated."""
+def against_best(results: pd.DataFrame, model: str, published: pd.DataFrame | None,
+                 reference: dict | None = None) -> pd.DataFrame:
+    """One row per (setting, metric) where ``model`` was evaluated. The best of the paper's five is the best mean
+    in ``results``, or in ``reference`` (a ``metrics.json`` of a run of the five) when given; when that model's
+    splits are not in ``results`` the row carries the reference's mean and no paired difference."""
     rows = []
     settings = [s for s in SETTINGS if s in set(results["setting"])]
     for setting in settings:
         for metric in METRICS:
             cell = results[(results["setting"] == setting) & (results["metric"] == metric)]
             means = cell.groupby("model")["value"].mean()
-            faithful = means[[m for m in AUTHORS_MODELS if m in means.index]]
+            pick = lambda name: cell[cell["model"] == name][["split", "value"]]
+            if reference is not None and setting in reference:
+                faithful = pd.Series({m: v[metric]["mean"] for m, v in reference[setting].items()
+                                      if m in AUTHORS_MODELS})
+            else:
+                faithful = means[[m for m in AUTHORS_MODELS if m in means.index]]
             if model not in means.index or faithful.empty:
                 continue
             best = faithful.idxmin() if metric in LOWER_IS_BETTER else faithful.idxmax()
-            pick = lambda name: cell[cell["model"] == name][["split", "value"]]
-            splits, diff, lo, hi = paired(pick(best), pick(model))
-            row = {"setting": setting, "metric": metric, "splits": splits, "best": best,
-                   "best_mean": means[best], "best_sd": pick(best)["value"].std(ddof=1),
+            rerun = best in means.index
+            splits, diff, lo, hi = paired(pick(best), pick(model)) if rerun else (0, np.nan, np.nan, np.nan)
+            best_mean = means[best] if rerun else float(faithful[best])
+            row = {"setting": setting, "metric": metric, "splits": splits or cell[cell["model"] == model].shape[0],
+                   "best": best, "best_mean": best_mean,
+                   "best_sd": pick(best)["value"].std(ddof=1) if rerun else np.nan,
                    "mean": means[model], "sd": pick(model)["value"].std(ddof=1),
-                   "diff": diff, "lo": lo, "hi": hi, "better": better(metric, means[model], means[best]),
-                   "paper_model": None, "paper": np.nan}
+                   "diff": diff, "lo": lo, "hi": hi, "better": better(metric, means[model], best_mean),
+                   "paired": rerun, "paper_model": None, "paper": np.nan}
             if published is not None:
                 paper = published[(published["setting"] == setting) & (published["metric"] == metric)]
                 if not paper.empty:
@@ -109,14 +123,19 @@ def against_best(results: pd.DataFrame, model: str, published: pd.DataFrame | No
 def table_markdown(table: pd.DataFrame, model: str) -> str:
     lines = []
     for setting, g in table.groupby("setting", sort=False):
-        lines += [f"### {setting} ({int(g['splits'].iloc[0])} splits)", "",
+        n = int(g.loc[g["paired"], "splits"].max()) if g["paired"].any() else int(g["splits"].iloc[0])
+        lines += [f"### {setting} ({n} splits)", "",
                   f"| metric | best of the five | {model} | {model} - best [paired 95%] | {model} better | "
                   f"paper's best published | {model} - paper |",
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in g.itertuples():
             paper = (f"{r.paper:.3f} ({r.paper_model}) | {r.mean - r.paper:+.3f}" if r.paper_model else "- | -")
-            lines.append(f"| {r.metric} | {r.best_mean:.3f} ± {r.best_sd:.3f} ({r.best}) | {r.mean:.3f} ± {r.sd:.3f} "
-                         f"| {r.diff:+.3f} [{r.lo:+.3f}, {r.hi:+.3f}] | {'**yes**' if r.better else 'no'} | {paper} |")
+            best = (f"{r.best_mean:.3f} ± {r.best_sd:.3f} ({r.best})" if r.paired
+                    else f"{r.best_mean:.3f} ({r.best}, reference run)")
+            diff = (f"{r.diff:+.3f} [{r.lo:+.3f}, {r.hi:+.3f}]" if r.paired
+                    else f"{r.mean - r.best_mean:+.3f} (not paired: {r.best} not rerun)")
+            lines.append(f"| {r.metric} | {best} | {r.mean:.3f} ± {r.sd:.3f} | {diff} | "
+                         f"{'**yes**' if r.better else 'no'} | {paper} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -127,14 +146,18 @@ def table(
     model: str = typer.Option(..., "--model", help="the candidate model"),
     published: Optional[Path] = typer.Option(Path("data/published/paper.csv"), "--published",
                                              help="the paper's published values (setting, model, metric, value)"),
+    reference: Optional[Path] = typer.Option(None, "--reference",
+                                             help="a metrics.json of a run of the five: which is best per cell"),
     out: Optional[Path] = typer.Option(None, "--out", help="write the markdown tables here"),
 ) -> None:
     """The candidate against the best of the paper's five in every cell."""
     paper = pd.read_csv(published) if published is not None and published.is_file() else None
-    result = against_best(read_eval(eval_dir), model, paper)
+    ref = io.read_json(reference) if reference is not None else None
+    result = against_best(read_eval(eval_dir), model, paper, ref)
     text = table_markdown(result, model)
     print(text)
-    print(f"{model} better than the best of the five in {int(result['better'].sum())} of {len(result)} cells")
+    print(f"{model} better than the best of the five in {int(result['better'].sum())} of {len(result)} cells "
+          f"({int(result['paired'].sum())} paired on the same splits)")
     if out:
         io.write_text(out, text)
 
