@@ -129,7 +129,8 @@ def table_markdown(table: pd.DataFrame, model: str) -> str:
                   f"paper's best published | {model} - paper |",
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in g.itertuples():
-            paper = (f"{r.paper:.3f} ({r.paper_model}) | {r.mean - r.paper:+.3f}" if r.paper_model else "- | -")
+            paper = (f"{r.paper:.3f} ({r.paper_model}) | {r.mean - r.paper:+.3f}" if isinstance(r.paper_model, str)
+                     else "- | -")
             best = (f"{r.best_mean:.3f} ± {r.best_sd:.3f} ({r.best})" if r.paired
                     else f"{r.best_mean:.3f} ({r.best}, reference run)")
             diff = (f"{r.diff:+.3f} [{r.lo:+.3f}, {r.hi:+.3f}]" if r.paired
