@@ -17,6 +17,15 @@ The server imports mlflow and everything a session runs, then forks a session fo
 first line is the stage's hello (working directory, environment, script, store URI), which it takes on
 before it runs the stage's calls. The server leaves once no stage has connected for IDLE_S seconds, under the
 socket's lock file, so that a stage never connects to a server on its way out.
+
+A failing store is one line on the stage's stderr, the stage's: :func:`failure` names the root of the error's chain
+(``attempt to write a readonly database``, ``database or disk is full``, ``No space left on device``), not the
+first line of MLflow's or SQLAlchemy's wrapper. What MLflow, SQLAlchemy and alembic log while a call runs is held
+back (:class:`_HeldLogs`) and passed on to their handlers once the call has succeeded; a failed call's records go
+to the agent server's log (``agent-*.log`` beside its socket) and nowhere else, so neither the stage's own agent
+(whose stderr is the stage's) nor a process that logs in itself prints MLflow's traceback of it. After a failure the
+agent lets go of its open runs without a word to the store, so that MLflow's exit handler does not try the store
+again.
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ import contextlib
 import fcntl
 import hashlib
 import json
+import logging
 import os
 import re
 import signal
@@ -67,9 +77,27 @@ def flatten_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, str
 
 
 def failure(exc: BaseException, uri: str) -> str:
-    """The one-line message of a failed store call: the store (credentials masked), the error's type and first line."""
-    detail = (str(exc).strip().splitlines() or [""])[0][:240]
-    return f"MLflow tracking failed (store {_masked(uri)}): {type(exc).__name__}: {detail}"
+    """The one-line message of a failed store call: the store (credentials masked), and the type and first line of
+    the error's root cause (:func:`root_cause`)."""
+    cause = root_cause(exc)
+    detail = (str(cause).strip().splitlines() or [""])[0][:240]
+    return f"MLflow tracking failed (store {_masked(uri)}): {type(cause).__name__}: {detail}"
+
+
+def root_cause(exc: BaseException) -> BaseException:
+    """The innermost error of ``exc``'s explicit chain: a SQLAlchemy error's ``orig`` (the database driver's own,
+    ``sqlite3.OperationalError: attempt to write a readonly database``), else ``__cause__`` (``raise ... from``), as
+    long as there is one. MLflow raises ``MlflowException(message=e) from e`` around SQLAlchemy's error, whose first
+    line may be a note (``(raised as a result of Query-invoked autoflush; ...)``) rather than what went wrong."""
+    seen = {id(exc)}
+    while True:
+        inner = getattr(exc, "orig", None)
+        if not isinstance(inner, BaseException):
+            inner = exc.__cause__
+        if inner is None or id(inner) in seen:
+            return exc
+        seen.add(id(inner))
+        exc = inner
 
 
 def _masked(uri: str) -> str:
@@ -224,20 +252,92 @@ OPS: dict[str, Callable[..., Any]] = {f.__name__: f for f in (
     open_parent, start_run, log_dataset, log_metrics, set_tags, log_artifact, log_artifacts, log_translator, end_run)}
 
 
-class Agent:
-    """Runs the calls of one stage, in order, until the first failure."""
+def _active_runs(mlflow: Any) -> list:
+    """MLflow's stack of active runs in this thread (the one its fluent API pushes ``start_run`` onto and its exit
+    handler ends); an empty list where a version keeps it elsewhere."""
+    stack = getattr(getattr(getattr(mlflow, "tracking", None), "fluent", None), "_active_run_stack", None)
+    found = stack.get() if stack is not None else None
+    return found if isinstance(found, list) else []
 
-    def __init__(self, uri: str) -> None:
+
+#: The loggers of the libraries a store call runs through: what they log during a failed call is that failure again.
+STORE_LOGGERS = ("mlflow", "sqlalchemy", "alembic", "huey", "urllib3", "requests")
+
+
+class _HeldLogs(logging.Handler):
+    """Holds every log record of this process while one call runs (:meth:`Agent._attempt`): every logger that has
+    handlers (MLflow's own, ``sqlalchemy.engine``, ``alembic``, the root) hands its records here instead. On the way
+    out the loggers get their handlers back; :meth:`pass_on` then gives each record to them as if it had never been
+    held, :meth:`drop` forgets those of :data:`STORE_LOGGERS` and passes on the others (another thread's, in a
+    process that logs in itself)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+        self._saved: list[tuple[logging.Logger, list[logging.Handler], bool]] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    def __enter__(self) -> "_HeldLogs":
+        loggers = [logging.getLogger(), *(found for found in list(logging.Logger.manager.loggerDict.values())
+                                          if isinstance(found, logging.Logger) and found.handlers)]
+        for logger in loggers:
+            self._saved.append((logger, logger.handlers, logger.propagate))
+            logger.handlers, logger.propagate = [self], False
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for logger, handlers, propagate in reversed(self._saved):
+            logger.handlers, logger.propagate = handlers, propagate
+        self._saved.clear()
+
+    def pass_on(self) -> None:
+        records, self.records = self.records, []
+        for record in records:
+            logging.getLogger(record.name).handle(record)
+
+    def drop(self) -> None:
+        self.records = [r for r in self.records if r.name.partition(".")[0] not in STORE_LOGGERS]
+        self.pass_on()
+
+
+class Agent:
+    """Runs the calls of one stage, in order, until the first failure. ``log_failures``: what MLflow logged during a
+    failed call goes to this process's log handlers (the agent server's log); otherwise it is dropped, the failure
+    being the stage's one line (the module docstring)."""
+
+    def __init__(self, uri: str, *, log_failures: bool = False) -> None:
         self.uri, self.results, self.error, self._mlflow = uri, {}, None, None
+        self._log_failures, self._outer_runs = log_failures, 0
 
     def run(self, call: Mapping[str, Any]) -> None:
+        def work(mlflow: Any) -> None:
+            args = [self._resolve(a) for a in call["args"]]
+            self.results[call["ref"]] = OPS[call["op"]](mlflow, *args)
+
+        self._attempt(work)
+
+    def _attempt(self, work: Callable[[Any], None]) -> None:
+        """``work(mlflow)`` unless a call failed already; what it logs is held while it runs (the module docstring),
+        and an error it raises becomes :attr:`error`."""
         if self.error:
             return
         try:
-            args = [self._resolve(a) for a in call["args"]]
-            self.results[call["ref"]] = OPS[call["op"]](self.mlflow, *args)
-        except Exception as exc:  # whatever the store raises (HTTP, SQLAlchemy, MLflow), the stage goes on
+            mlflow = self.mlflow  # imported before the logs are held: the import sets MLflow's loggers up
+        except Exception as exc:
             self.error = failure(exc, self.uri)
+            return
+        with _HeldLogs() as held:
+            try:
+                work(mlflow)
+            except Exception as exc:  # whatever the store raises (HTTP, SQLAlchemy, MLflow), the stage goes on
+                self.error = failure(exc, self.uri)
+                self._let_go()
+        if self.error and not self._log_failures:
+            held.drop()
+        else:
+            held.pass_on()
 
     @property
     def mlflow(self) -> Any:
@@ -247,20 +347,26 @@ class Agent:
             import mlflow
             mlflow.set_tracking_uri(self.uri)
             self._mlflow = mlflow
+            self._outer_runs = len(_active_runs(mlflow))  # a host's own active runs (a notebook's), not ours
         return self._mlflow
+
+    def _let_go(self) -> None:
+        """After a failure: the runs this agent made active stop being MLflow's active runs, without a call to the
+        store (which just failed), so that MLflow's exit handler (``end_run`` at exit) does not try it again. They
+        stay RUNNING in the store until a later stage on this host marks them KILLED (:func:`end_orphans`)."""
+        del _active_runs(self._mlflow)[self._outer_runs:]
 
     def value(self, ref: Mapping[str, Any]) -> Any:
         return None if self.error else self._resolve(ref)
 
     def kill_open_runs(self) -> None:
         """The stage is gone without closing: every run it left open ends KILLED."""
-        if self._mlflow is None or self.error:
-            return
-        try:
-            while self._mlflow.active_run() is not None:
-                self._mlflow.end_run("KILLED")
-        except Exception as exc:
-            self.error = failure(exc, self.uri)
+        def work(mlflow: Any) -> None:
+            while mlflow.active_run() is not None:
+                mlflow.end_run("KILLED")
+
+        if self._mlflow is not None:
+            self._attempt(work)
 
     def _resolve(self, arg: Any) -> Any:
         if isinstance(arg, dict) and "$ref" in arg:
@@ -296,6 +402,7 @@ def _ignore_stops() -> None:
 def main(argv0: str, uri: str) -> None:
     """One stage's agent on stdin / stdout."""
     _ignore_stops()
+    logging.raiseExceptions = False  # a log write that fails (a full disk) prints no traceback of its own
     sys.argv[0] = argv0  # MLflow's source tags (name, git commit) describe the stage's script, not this one
     answers = os.fdopen(os.dup(1), "w", encoding="utf-8")
     os.dup2(2, 1)  # whatever MLflow prints goes to stderr, never into the answers
@@ -312,6 +419,7 @@ def server(path: str, idle_s: float) -> None:
         os.umask(mask)
     listener.listen(64)
     bound = os.stat(path).st_ino
+    logging.raiseExceptions = False  # a log write that fails (a full disk) prints no traceback of its own
     _import_for_sessions()
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps the sessions
     listener.settimeout(1.0)
@@ -367,7 +475,7 @@ def _session(conn: socket.socket) -> None:
             os.environ.clear()
             os.environ.update(hello["env"])
             sys.argv[:1] = [hello["argv0"]]
-            serve(reader, writer, Agent(hello["uri"]))
+            serve(reader, writer, Agent(hello["uri"], log_failures=True))  # into the server's log
     except BaseException:
         traceback.print_exc()
         code = 1
