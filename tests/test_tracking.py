@@ -606,3 +606,113 @@ def test_the_agent_server_leaves_when_idle_and_removes_its_socket(tmp_path):
                               env=stage_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     assert server.wait(timeout=120) == 0, server.stderr.read()
     assert not path.exists()
+
+
+#: A stage's ``sitecustomize`` in the tests below: its SQLite store fails as ``FORCELANG_TEST_STORE`` says, read when
+#: each statement runs (so that one agent server serves stages of either kind): ``readonly`` opens every connection
+#: with ``PRAGMA query_only`` (SQLite's own "attempt to write a readonly database", as a store chmod 444 gives),
+#: ``full`` fails the first metric written with SQLite's "database or disk is full" (a disk that fills during logging).
+STORE_FAULTS = textwrap.dedent('''
+    import os
+    import re
+    import sqlite3
+    import sqlite3.dbapi2
+
+    _connect = sqlite3.connect
+
+
+    def _check(sql):
+        if os.environ.get("FORCELANG_TEST_STORE") == "full" and re.match(r"\\s*INSERT INTO metrics\\b", sql):
+            raise sqlite3.OperationalError("database or disk is full")
+
+
+    class _Cursor(sqlite3.Cursor):
+        def execute(self, sql, *args):
+            _check(sql)
+            return super().execute(sql, *args)
+
+        def executemany(self, sql, *args):
+            _check(sql)
+            return super().executemany(sql, *args)
+
+
+    class _Connection(sqlite3.Connection):
+        def cursor(self, factory=_Cursor):
+            return super().cursor(factory)
+
+
+    def connect(*args, **kwargs):
+        kwargs.setdefault("factory", _Connection)
+        connection = _connect(*args, **kwargs)
+        if os.environ.get("FORCELANG_TEST_STORE") == "readonly":
+            connection.execute("PRAGMA query_only = 1")
+        return connection
+
+
+    sqlite3.connect = sqlite3.dbapi2.connect = connect
+''')
+IN_THE_STAGE = ("import mlflow, runpy, sys; sys.argv = ['stage.py', 'first']; "  # a stage that uses MLflow itself
+                "runpy.run_path('stage.py', run_name='__main__')")
+
+
+@pytest.mark.parametrize("agent", ["agent server", "own agent", "in the stage"])
+@pytest.mark.parametrize("fault, cause", [("readonly", "attempt to write a readonly database"),
+                                          ("full", "database or disk is full")])
+def test_a_failing_store_is_one_warning_line_naming_its_cause(tmp_path, short_tmpdir, agent, fault, cause):
+    """A read-only store or a full disk: the stage's stderr is one warning line, naming the cause SQLite gives, and
+    no traceback, whichever process talks to MLflow; the agent server keeps MLflow's own account in its log."""
+    write_project(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+    (tmp_path / "store").mkdir()
+    client_for(uri).search_experiments()  # the store exists, tables and all, before it fails
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(STORE_FAULTS)
+    tmpdir = short_tmpdir / ("d" * 100) if agent == "own agent" else short_tmpdir  # too long for a socket's path
+    tmpdir.mkdir(exist_ok=True)
+    env = {**stage_env(uri), "PYTHONPATH": f"{hook}{os.pathsep}{REPO}", "FORCELANG_TEST_STORE": fault,
+           "TMPDIR": str(tmpdir)}
+    command = ["-c", IN_THE_STAGE] if agent == "in the stage" else ["stage.py", "first"]
+    done = subprocess.run([sys.executable, *command], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "out_first.txt").read_text() == "first"
+    [line] = done.stderr.splitlines()
+    assert line.startswith("forcelang.tracking: MLflow tracking failed") and cause in line, line
+    assert "autoflush" not in line and "(tracking.on_error: warn)" in line
+    logs = list((tmpdir / f"forcelang-{os.getuid()}").glob("agent-*.log"))
+    if agent == "agent server":
+        assert cause in logs[0].read_text() and "Traceback" in logs[0].read_text()
+    else:
+        assert logs == []
+    if fault == "full":  # the runs opened before the disk filled are left as they were, not ended at exit
+        assert {r.info.run_name: r.info.status for r in all_runs(uri)}["first"] == "RUNNING"
+
+
+def test_a_tracking_failure_names_the_root_of_its_chain():
+    """MLflow wraps SQLAlchemy's error, which wraps the driver's: the message is the driver's, or an OSError's."""
+    import sqlite3
+
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    def chained(inner: BaseException) -> MlflowException:
+        try:
+            try:
+                raise inner
+            except BaseException as err:
+                raise MlflowException(message=err) from err
+        except MlflowException as outer:
+            return outer
+
+    database = sqlalchemy.exc.OperationalError("INSERT INTO runs ...", {}, sqlite3.OperationalError(
+        "attempt to write a readonly database"))
+    database.args = ("(raised as a result of Query-invoked autoflush; consider using a session.no_autoflush "
+                     "block)\n" + str(database),)
+    line = tracking.failure(chained(database), "sqlite:////x/mlflow.db")
+    assert line == ("MLflow tracking failed (store sqlite:////x/mlflow.db): OperationalError: attempt to write a "
+                    "readonly database")
+    disk = OSError(28, "No space left on device")
+    assert tracking.failure(chained(disk), "sqlite:///m.db").endswith("OSError: [Errno 28] No space left on device")
+    assert tracking.failure(RuntimeError("plain\nsecond line"), "http://u:p@host").endswith(
+        "(store http://***@host): RuntimeError: plain")
