@@ -1,6 +1,7 @@
 """The ``forcelang`` command: raw data in, trained translators out, and the tools around the pipeline.
 
-Commands: simulate, validate, import-pickles, add-participant, translate, describe, serve, fetch-sbert, exp-args.
+Commands: simulate, validate, import-pickles, add-participant, translate, describe, serve, fetch-sbert, exp-args,
+check-params.
 
 User errors (a bad file, a missing model, no project here) end as one line per problem on stderr, ``error: ...``
 saying what is wrong, where, and what to do, and exit code 1 (2 for usage errors, as click has it); only a bug
@@ -371,6 +372,24 @@ def exp_args(
     if not isinstance(values, dict):
         raise UserError(f"{file}: expected a mapping of params sections, e.g. `train: {{epochs: 10}}`")
     typer.echo(" ".join(flags("", values)))
+
+
+@app.command("check-params", cls=_Command)
+def check_params(
+    file: Path = typer.Argument(Path("params.yaml"), help="The params file, in the project root."),
+    overlay: List[Path] = typer.Option([], "--overlay", metavar="PATH",
+                                       help="A params file laid over FILE, as dvc exp run -S sets it (repeatable)."),
+) -> None:
+    """Check a params file against the schema every stage checks first.
+
+    Lists every problem, one line each naming its key and what it takes, and exits 1 if there is any; otherwise
+    prints FILE: OK. An overlay sets only some keys (params/quick.yaml): its keys replace FILE's, and the result is
+    checked, as dvc exp run -n quick $(forcelang exp-args params/quick.yaml) would run it.
+    """
+    from forcelang.params_schema import load
+
+    load(file, overlay)  # a problem: ParamsError, one error line each
+    typer.echo(f"{' + '.join(map(str, [file, *overlay]))}: OK")
 
 
 @app.command(cls=_Command)

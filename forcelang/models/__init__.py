@@ -18,11 +18,15 @@ Where it sits: the ``train`` and ``evaluate`` stages call :func:`make_model`; ``
 
 from __future__ import annotations
 
+import ast
+import functools
 import importlib
 import inspect
+import keyword
 import os
 import shutil
 import tempfile
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -91,6 +95,116 @@ def phrase_vectors(params: Mapping[str, Any], name: str, data_phrases: Sequence[
 
 
 TRAIN_KEYS = ("precision", "random_draws", "device")  # what a neural model takes from params.yaml's `train`
+NOT_HYPERPARAMETERS = ("self", "name", "phrase_vectors", *TRAIN_KEYS)  # the other arguments of a MODEL's __init__
+
+
+def params_key(argument: str) -> str:
+    """The params.yaml key of a MODEL's ``__init__`` argument: ``lambda`` for ``lambda_`` (a Python keyword with the
+    usual trailing underscore), every other name as it is."""
+    bare = argument.removesuffix("_")
+    return bare if argument.endswith("_") and keyword.iskeyword(bare) else argument
+
+
+def argument_name(key: str) -> str:
+    """The ``__init__`` argument of the params.yaml key ``key`` (:func:`params_key` the other way)."""
+    return f"{key}_" if keyword.iskeyword(key) else key
+
+
+@dataclass(frozen=True)
+class Hyperparameter:
+    """One key of a model's params section, as its architecture's ``MODEL.__init__`` declares it: the argument's
+    annotation (constraints included, ``Annotated[int, Ge(1)]``), and its default when it has one."""
+
+    key: str
+    annotation: Any
+    required: bool
+    default: Any = None
+
+
+#: What a MODEL's ``__init__`` annotations may use to be read without importing the module (:func:`hyperparameters`).
+_LIGHT_MODULES = ("typing", "collections.abc", "annotated_types")
+
+
+@functools.cache
+def hyperparameters(module: str) -> dict[str, Hyperparameter]:
+    """The params section of architecture ``module``: the keyword arguments of its ``MODEL``'s ``__init__`` but
+    :data:`NOT_HYPERPARAMETERS`, by :func:`params_key`, in their order.
+
+    Read from the source of ``forcelang/models/<module>.py`` when its annotations and defaults need nothing but
+    builtins, ``typing``, ``annotated_types`` and the module's own literal constants (``Literal[CONTRASTIVE]``): so
+    that checking params.yaml imports no torch or scikit-learn. Otherwise (``MODEL`` defined some other way, an
+    annotation naming another module's type) from the imported class, which says the same, slower."""
+    path = Path(__file__).with_name(f"{module}.py")
+    if not module.isidentifier() or not path.is_file():
+        raise ValueError(f"architecture {module!r}: expected forcelang/models/{module}.py defining MODEL")
+    found = _source_hyperparameters(path)
+    if found is not None:
+        return found
+    init = architecture(module).__init__
+    hints = typing.get_type_hints(init, include_extras=True)
+    return {params_key(name): Hyperparameter(params_key(name), hints.get(name, Any),
+                                             p.default is inspect.Parameter.empty,
+                                             None if p.default is inspect.Parameter.empty else p.default)
+            for name, p in inspect.signature(init).parameters.items() if name not in NOT_HYPERPARAMETERS}
+
+
+def _source_hyperparameters(path: Path) -> dict[str, Hyperparameter] | None:
+    """:func:`hyperparameters` from the module's source, None where it cannot be read so."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    names: dict[str, Any] = {"None": None, **{t.__name__: t for t in (int, float, str, bool, list, tuple, dict)}}
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.module in _LIGHT_MODULES and node.level == 0:
+            imported = importlib.import_module(node.module)
+            names.update({a.asname or a.name: getattr(imported, a.name) for a in node.names if a.name != "*"})
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("forcelang.") and node.level == 0:
+            constants = _literal_constants(Path(__file__).parents[2].joinpath(*node.module.split(".")))
+            names.update({a.asname or a.name: constants[a.name] for a in node.names if a.name in constants})
+        elif isinstance(node, ast.Import):
+            names.update({a.asname or a.name: importlib.import_module(a.name) for a in node.names
+                          if a.name in _LIGHT_MODULES and (a.asname or "." not in a.name)})
+    names.update(_literal_constants(path.with_suffix("")))
+    model = next((node.value.id for node in tree.body if isinstance(node, ast.Assign) and len(node.targets) == 1
+                  and isinstance(node.targets[0], ast.Name) and node.targets[0].id == "MODEL"
+                  and isinstance(node.value, ast.Name)), None)
+    cls = next((node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == model), None)
+    init = next((f for f in getattr(cls, "body", []) if isinstance(f, ast.FunctionDef) and f.name == "__init__"), None)
+    if init is None or init.args.vararg or init.args.kwarg:
+        return None
+    positional = init.args.posonlyargs + init.args.args
+    defaults = dict(zip([a.arg for a in positional][len(positional) - len(init.args.defaults):], init.args.defaults))
+    defaults.update({a.arg: d for a, d in zip(init.args.kwonlyargs, init.args.kw_defaults) if d is not None})
+    found = {}
+    for argument in positional + init.args.kwonlyargs:
+        if argument.arg in NOT_HYPERPARAMETERS:
+            continue
+        try:
+            annotation = Any if argument.annotation is None else eval(  # noqa: S307 (names: only the above)
+                compile(ast.Expression(argument.annotation), str(path), "eval"), {"__builtins__": {}}, names)
+            default = ast.literal_eval(defaults[argument.arg]) if argument.arg in defaults else None
+        except Exception:
+            return None
+        key = params_key(argument.arg)
+        found[key] = Hyperparameter(key, annotation, argument.arg not in defaults, default)
+    return found
+
+
+@functools.cache
+def _literal_constants(module: Path) -> dict[str, Any]:
+    """The top-level constants of the module file ``<module>.py`` that are literals (``CONTRASTIVE = ("infonce",
+    "margin")``), read from its source; a module that is not there has none."""
+    path = module / "__init__.py" if module.is_dir() else module.with_suffix(".py")
+    if not path.is_file():
+        return {}
+    constants = {}
+    for node in ast.parse(path.read_text(encoding="utf-8")).body:
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(
+            node, ast.AnnAssign) and node.value is not None else []
+        if len(targets) == 1 and isinstance(targets[0], ast.Name):
+            try:  # a constant that is no literal (frozenset(...), a dict of classes) stays unknown
+                constants[targets[0].id] = ast.literal_eval(node.value)
+            except (ValueError, TypeError, SyntaxError, MemoryError, RecursionError):
+                pass
+    return constants
 
 
 def train_settings(params: Mapping[str, Any], name: str) -> dict[str, Any]:
@@ -107,27 +221,28 @@ def make_model(params: Mapping[str, Any], name: str, *, phrase_vectors: PhraseVe
     (resolved when it fits) for the neural ones, and its phrase vectors (:func:`phrase_vectors`). ``seed`` overrides
     the section's ``seed`` (one seed per evaluation split).
 
-    The section must hold exactly the hyperparameters its architecture takes (``lambda`` is spelled ``lambda_`` in
-    Python): a missing or unknown key is a ``ValueError`` naming it.
+    The section must hold exactly the hyperparameters its architecture takes (:func:`hyperparameters`; ``lambda``
+    is the argument ``lambda_``): a missing or unknown key is a ``ValueError`` naming it as params.yaml spells it.
     """
     model = spec(params, name)
     cls = architecture(model.architecture)
     if (model.encoding == "binary") != isinstance(phrase_vectors, BinaryVector):
         raise ValueError(f"{name} is declared under models.{model.encoding} but was given "
                          f"{type(phrase_vectors).__name__} phrase vectors")
-    kwargs = {("lambda_" if k == "lambda" else k): v for k, v in params[name].items()}
+    kwargs = {argument_name(k): v for k, v in params[name].items()}
     taken = {k: p for k, p in inspect.signature(cls.__init__).parameters.items()
              if k not in ("self", "name", "phrase_vectors")}
     kwargs.update(train_settings(params, name))
     if seed is not None and "seed" in taken:
         kwargs["seed"] = int(seed)
-    unknown = sorted(set(kwargs) - set(taken))
-    missing = sorted(k for k, p in taken.items() if p.default is inspect.Parameter.empty and k not in kwargs)
+    unknown = sorted(params_key(k) for k in set(kwargs) - set(taken))
+    missing = sorted(params_key(k) for k, p in taken.items()
+                     if p.default is inspect.Parameter.empty and k not in kwargs)
     if unknown or missing:
         raise ValueError(f"params.yaml section {name} (architecture {model.architecture}): "
                          + "; ".join(s for s in (f"unknown keys {unknown}" if unknown else "",
                                                  f"missing keys {missing}" if missing else "") if s)
-                         + f"; it takes {sorted(k for k in taken if k not in TRAIN_KEYS)}")
+                         + f"; it takes {sorted(params_key(k) for k in taken if k not in TRAIN_KEYS)}")
     return cls(name=name, phrase_vectors=phrase_vectors, **kwargs)
 
 
@@ -157,5 +272,5 @@ def save_model(model: Translator, path: str | os.PathLike) -> Path:
     return path
 
 
-__all__ = ["ENCODINGS", "ModelSpec", "Translator", "architecture", "declared", "load_model", "make_model",
-           "phrase_vectors", "save_model", "spec"]
+__all__ = ["ENCODINGS", "Hyperparameter", "ModelSpec", "Translator", "architecture", "argument_name", "declared",
+           "hyperparameters", "load_model", "make_model", "params_key", "phrase_vectors", "save_model", "spec"]

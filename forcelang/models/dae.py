@@ -21,15 +21,16 @@ loss for S splits trained together (``batched.py``), with :func:`split_info_nce`
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Annotated, Literal, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from annotated_types import Ge, Gt, Interval
 from torch import nn
 
 from forcelang.models import base, batched, training
-from forcelang.models.phrase_codecs import phrase_codec
+from forcelang.models.phrase_codecs import CE_SCALES, phrase_codec
 from forcelang.vocab import Phrase
 
 CONTRASTIVE = ("infonce", "margin")
@@ -104,11 +105,14 @@ def split_margin_contrastive(z_f: torch.Tensor, z_p: torch.Tensor, rows: batched
 class DAE(base.Translator):
     """Dual autoencoder; ``phrase_vectors`` makes it DAE_B (a ``BinaryVector``) or DAE_S (a ``PhraseTable``)."""
 
-    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[int], latent_dim: int,
-                 dropout: float, dropout_nets: str, epochs: int, lr: float, noise: float, k_r: float, k_z: float,
-                 k_t: float, contrastive: str, temperature: float, margin: float, lambda_: float,
-                 margin_sign: float, seed: int, precision: str, random_draws: str = "torch", device: str = "cpu",
-                 ce_scale: str | None = None) -> None:
+    # The hyperparameters as params.yaml's section checks them (forcelang.params_schema), constraints included.
+    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[Annotated[int, Ge(1)]],
+                 latent_dim: Annotated[int, Ge(1)], dropout: Annotated[float, Interval(ge=0, lt=1)],
+                 dropout_nets: Literal[DROPOUT_NETS], epochs: Annotated[int, Ge(1)], lr: Annotated[float, Gt(0)],
+                 noise: Annotated[float, Ge(0)], k_r: float, k_z: float, k_t: float,
+                 contrastive: Literal[CONTRASTIVE], temperature: Annotated[float, Gt(0)], margin: float,
+                 lambda_: float, margin_sign: float, seed: int, precision: str, random_draws: str = "torch",
+                 device: str = "cpu", ce_scale: Literal[CE_SCALES] | None = None) -> None:
         if contrastive not in CONTRASTIVE:
             raise ValueError(f"{name}.contrastive must be one of {CONTRASTIVE}, got {contrastive!r}")
         if dropout_nets not in DROPOUT_NETS:

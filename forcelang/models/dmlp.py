@@ -15,15 +15,17 @@ is the same as training them apart: they share no parameter and Adam's update is
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Annotated, Literal, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from annotated_types import Ge, Gt, Interval
 from torch import nn
 
 from forcelang.models import base, batched, training
-from forcelang.models.phrase_codecs import phrase_codec
+from forcelang.models.phrase_codecs import CE_SCALES, phrase_codec
+from forcelang.models.training import ACTIVATION_NAMES
 from forcelang.vocab import Phrase
 
 
@@ -40,10 +42,13 @@ class DMLPNets(nn.Module):
 class DMLP(base.Translator):
     """Direct MLPs; ``phrase_vectors`` makes it DMLP_B (a ``BinaryVector``) or DMLP_S (a ``PhraseTable``)."""
 
-    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[int],
-                 activation_force_to_phrase: str, dropout_force_to_phrase: float, dropout_phrase_to_force: float,
-                 epochs: int, lr: float, noise: float, seed: int, precision: str, random_draws: str = "torch",
-                 device: str = "cpu", ce_scale: str | None = None) -> None:
+    # The hyperparameters as params.yaml's section checks them (forcelang.params_schema), constraints included.
+    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, hidden: Sequence[Annotated[int, Ge(1)]],
+                 activation_force_to_phrase: Literal[ACTIVATION_NAMES],
+                 dropout_force_to_phrase: Annotated[float, Interval(ge=0, lt=1)],
+                 dropout_phrase_to_force: Annotated[float, Interval(ge=0, lt=1)], epochs: Annotated[int, Ge(1)],
+                 lr: Annotated[float, Gt(0)], noise: Annotated[float, Ge(0)], seed: int, precision: str,
+                 random_draws: str = "torch", device: str = "cpu", ce_scale: Literal[CE_SCALES] | None = None) -> None:
         if activation_force_to_phrase not in training.ACTIVATIONS:
             raise ValueError(f"{name}.activation_force_to_phrase must be one of {', '.join(training.ACTIVATIONS)}, "
                              f"got {activation_force_to_phrase!r}")

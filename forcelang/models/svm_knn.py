@@ -30,9 +30,10 @@ import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Sequence
+from typing import Annotated, Literal, Sequence
 
 import numpy as np
+from annotated_types import Ge, Gt
 from sklearn.neighbors import NearestNeighbors
 from sklearn.svm import SVC
 
@@ -44,6 +45,7 @@ from forcelang.vocab import Phrase
 
 _WEIGHTS = "model.skops"
 KNN_METHODS = ("nearest_trials", "phrase_mean")
+GAMMAS = ("scale", "auto")  # SVC's named kernel widths; else a number > 0
 RAMPS = ("linspace", "cumulative")
 #: The only types a saved SVM_KNN may contain; anything else in a model file is refused at load.
 _TRUSTED_TYPES = frozenset(
@@ -141,8 +143,10 @@ def _predict_slot(model: SVC | int, x: np.ndarray) -> np.ndarray:
 class SVMKNN(base.Translator):
     """RBF SVC per phrase slot on J(T) for force -> phrase; k-NN + linear ramp for phrase -> force."""
 
-    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, C: float, gamma: str | float, knn: str,
-                 k: int, ramp: str) -> None:
+    # The hyperparameters as params.yaml's section checks them (forcelang.params_schema), constraints included.
+    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, C: Annotated[float, Gt(0)],
+                 gamma: Literal[GAMMAS] | Annotated[float, Gt(0)], knn: Literal[KNN_METHODS],
+                 k: Annotated[int, Ge(1)], ramp: Literal[RAMPS]) -> None:
         if not isinstance(phrase_vectors, BinaryVector):
             raise ValueError(f"{name}: the svm_knn architecture works on the binary phrase vector's label codes; "
                              "declare it under models.binary in params.yaml")

@@ -34,7 +34,8 @@ from forcelang.progress import bar
 
 PRECISIONS = ("fp32", "bf16")  # what a fit runs in; train.precision may also say auto (resolve_precision)
 PRECISION_SETTINGS = ("auto", *PRECISIONS)
-ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "silu": nn.SiLU}
+ACTIVATION_NAMES = ("relu", "silu")  # a literal, so that params.yaml's check reads it without importing torch
+ACTIVATIONS: dict[str, type[nn.Module]] = dict(zip(ACTIVATION_NAMES, (nn.ReLU, nn.SiLU)))
 WEIGHTS_FILE = "weights.safetensors"
 BAR_EVERY = 16  # epochs between progress-bar updates (each reads the loss back, a sync point)
 DEVICE_SETTINGS = ("auto", "cpu", "cuda")  # train.device; auto: cuda where torch sees a CUDA device, else cpu
