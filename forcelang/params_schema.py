@@ -135,7 +135,7 @@ class Loso(Section):
 
 class Eval(Section):
     settings: Annotated[list[Literal[SETTINGS]], MinLen(1)]
-    seed: int
+    seed: Annotated[int, Ge(0)]  # numpy's default_rng([seed, i]) takes no negative seed
     workers: Literal["auto"] | Count
     backend: Literal[BACKENDS]
     dask: Dask
