@@ -65,7 +65,7 @@ def test_a_bad_param_is_one_line_naming_its_key_from_a_stage_and_from_check_para
         assert ", lambda, " in line and "lambda_" not in line
 
 
-@pytest.mark.parametrize("overlays", [[], ["params/quick.yaml"], ["params/improvements.yaml"]])
+@pytest.mark.parametrize("overlays", [[], ["params/quick.yaml"], ["params/improvements.yaml"], ["params/beyond.yaml"]])
 def test_the_shipped_params_and_their_overlays_pass(overlays, monkeypatch):
     monkeypatch.chdir(REPO)
     assert load("params.yaml", overlays)["models"]
@@ -151,7 +151,7 @@ def test_a_models_section_is_its_architectures_init_read_from_the_source(tmp_pat
     from forcelang.models import NOT_HYPERPARAMETERS, Hyperparameter, _source_hyperparameters, architecture, params_key
 
     modules = sorted(p.stem for p in (REPO / "forcelang" / "models").glob("*.py") if "\nMODEL = " in p.read_text())
-    assert modules == ["dae", "dmlp", "svm_knn"]
+    assert modules == ["axis", "dae", "dmlp", "svm_knn"]
     for module in modules:
         init = architecture(module).__init__
         hints = typing.get_type_hints(init, include_extras=True)

@@ -41,7 +41,9 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Annotated, Literal, Sequence
+
+from annotated_types import Gt
 
 import numpy as np
 from sklearn.linear_model import LogisticRegression, Ridge
@@ -133,9 +135,11 @@ class AxisTranslator(base.Translator):
     """Ridge regression on axis x modifier features for phrase -> force; a shape classifier and the geometry of
     J(T), decoded by minimum Bayes risk, for force -> phrase."""
 
-    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, direction_code: str, decode: str,
-                 unseen_modifier: str, profile_fit: str, alpha: float, C: float, modifier_temperature: float,
-                 direction_temperature: float, posterior_temperature: float) -> None:
+    def __init__(self, *, name: str, phrase_vectors: base.PhraseVectors, direction_code: Literal[DIRECTION_CODES],
+                 decode: Literal[DECODES], unseen_modifier: Literal[UNSEEN_MODIFIERS],
+                 profile_fit: Literal[PROFILE_FITS], alpha: Annotated[float, Gt(0)], C: Annotated[float, Gt(0)],
+                 modifier_temperature: Annotated[float, Gt(0)], direction_temperature: Annotated[float, Gt(0)],
+                 posterior_temperature: Annotated[float, Gt(0)]) -> None:
         self.name, self.phrase_vectors = name, phrase_vectors
         self.params = {"direction_code": direction_code, "decode": decode, "unseen_modifier": unseen_modifier,
                        "profile_fit": profile_fit, "alpha": alpha, "C": C, "modifier_temperature": modifier_temperature,
